@@ -1,0 +1,11 @@
+"""stereodiff-jax: a JAX/Flax implementation of StereoDiffuer.
+
+Modules (imports point downwards only):
+  schedule, sampler, metrics, geometry   the math, knowing nothing about models or data
+  data/                                  file formats, datasets, pipelines (NumPy only)
+  models/                                Flax Linen modules
+  losses, training, inference            compose the model with the math
+  checkpoint, viz, baselines             utilities
+"""
+
+__version__ = "0.1.0"

@@ -1,0 +1,1 @@
+"""Stereo data: file formats (`io`), datasets and pipelines. NumPy only, no JAX."""
