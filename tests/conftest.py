@@ -7,7 +7,12 @@ import os
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 
+import sys  # noqa: E402
+
 import jax  # noqa: E402
+
+# configs/ is a plain folder at the repository root (not installed): make it importable.
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 jax.config.update("jax_num_cpu_devices", 2)
 # Tests check numbers, not speed: skip most of XLA's optimisation passes to compile faster.

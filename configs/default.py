@@ -1,0 +1,76 @@
+"""The full StereoDiffuer configuration of the paper (architecture.md sections 1-2).
+
+Scene Flow pre-training recipe (paper, Implementation Details): batch 6, 256 x 512 random
+crops, D = 192, Adam(0.9, 0.999), lr 1e-3 halved at epochs 14, 16 and 18 of 20. Four
+reverse steps at indices (800, 355, 88, 0).
+
+    python train.py --config configs/default.py --workdir runs/sceneflow
+
+Parameters: 21.62 M (backbone 3.32 M, regularisation 3.89 M, SAP + attention 0.24 M,
+U-Net 14.17 M), checked by tests/test_model.py against architecture.md section 3.
+"""
+
+import ml_collections
+
+
+def get_config() -> ml_collections.ConfigDict:
+    c = ml_collections.ConfigDict()
+    c.name = "default"
+    c.seed = 0
+
+    m = c.model = ml_collections.ConfigDict()
+    m.max_disp = 192  # D; a multiple of 64 (the H/16 volume has D/16 planes, halved twice)
+    m.stem_channels = 32  # stem convs of the feature extractor
+    m.channels = (32, 64, 128, 128)  # layer1..layer4 widths (GwcNet-gc)
+    m.blocks = (3, 16, 3, 3)  # BasicBlocks per layer
+    m.concat_hidden = 128  # the 3x3 ConvBN of the concat-feature branch
+    m.concat_channels = 12  # concat feature width (volume gets 2 x 12)
+    m.num_groups = 40  # group-wise correlation groups (320 / 40 = 8 channels each)
+    m.gamma_channels = 32  # hourglass width c (c / 2c / 4c)
+    m.sap_input = "l4"  # SAP reads layer4 of the left image ("gwc": the 320-ch feature)
+    m.sap_scale_by_n = True  # inferred: o_s * N so SSB is resolution-invariant (spec 1.7)
+    m.use_ssb = True  # spatial saliency block (Table 2 ablation)
+    m.use_csb = True  # channel saliency block (Table 2 ablation)
+    m.key_dim = 32  # cross-attention query/key width
+    m.num_heads = 4  # cross-attention heads
+    m.cond_channels = 32  # channels of C' in the condition (plus 1 for norm(D_ini))
+    m.attention_residual = True  # inferred: C' = S + proj(attention) before the last 1x1
+    m.unet_base = 32  # U-Net inner width
+    m.unet_mults = (1, 2, 4, 8)  # width multipliers per level (H, H/2, H/4, H/8)
+    m.unet_res_blocks = 2  # ResBlocks per encoder level (decoder: + 1)
+    m.unet_groups = 16  # GroupNorm groups
+    m.time_dim = 32  # sinusoidal embedding width of the schedule index j
+    m.time_hidden = 128  # time MLP width
+    m.residual_y0 = True  # inferred: y0_hat = norm(D_ini) + U-Net (zero-init last conv)
+    m.stop_grad_dini = False  # stop the gradient of D_ini inside the condition (ablation)
+    m.refine_stride = 1  # the U-Net runs at H / refine_stride (1 = full resolution)
+    m.conv3d_impl = "fast"  # "fast" (CPU-friendly equivalent forms) or "lax" (XLA's own)
+    m.remat = False  # rematerialise hourglass and U-Net blocks to save training memory
+
+    d = c.diffusion = ml_collections.ConfigDict()
+    d.num_timesteps = 1000  # T
+    d.cosine_s = 0.008  # cosine schedule offset
+    d.num_steps = 4  # reverse steps at inference -> indices (0, 88, 355, 800)
+    d.single_step = "start"  # n = 1: "start" = (800,) (spec), "formula" = (0,) (literal)
+    d.start = "noise"  # sampler start: "noise" (paper) or "dini" (SDEdit-style from D_ini)
+    d.clip_y0 = True  # clip y0_hat to [-1, 1] at inference, noise recomputed from it
+    d.train_refine_scales = (0, 1, 2)  # scales whose D_ini is refined in training (0=coarsest)
+    d.eval_seed = 0  # fixed PRNG seed of the start noise at evaluation
+
+    t = c.train = ml_collections.ConfigDict()
+    t.batch_size = 6  # global batch
+    t.crop_size = (256, 512)  # random training crop (H, W)
+    t.learning_rate = 1e-3
+    t.lr_boundaries_epochs = (14, 16, 18)  # epochs at which the lr is multiplied by lr_decay
+    t.lr_decay = 0.5
+    t.num_epochs = 20
+    t.steps_per_epoch = 5909  # 35,454 Scene Flow pairs / batch 6
+    t.num_steps = 20 * 5909  # total optimiser steps
+    t.loss_weights = (0.5, 0.7, 1.0)  # eta_k, coarsest to finest
+    t.adam_b1 = 0.9
+    t.adam_b2 = 0.999
+    t.checkpoint_every_steps = 2000
+    t.keep_checkpoints = 3
+    t.log_every_steps = 50
+    t.eval_every_steps = 5000
+    return c

@@ -1,0 +1,1 @@
+"""Flax Linen modules of StereoDiffuer (NHWC images, NDHWC volumes)."""

@@ -1,0 +1,73 @@
+"""Coarse-to-fine 3-D regularisation `C_i^A = Gamma_i{ up(C_{i-1}^A) (+) C_i }`.
+
+Gamma_i follows GwcNet's dres0 / dres1 / hourglass / classifier with one hourglass per
+scale (architecture.md 1.5). What passes between scales is the 32-channel hourglass output
+(before the 1-channel head), upsampled trilinearly x2 in D, H and W.
+"""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from stereodiff_jax.models.layers import Conv3D, ConvBN3D, batch_norm
+
+
+class Hourglass(nn.Module):
+    """GwcNet hourglass: two stride-2 stages down, two transposed convs up, 1x1 redirects."""
+
+    channels: int
+    impl: str = "fast"
+
+    @nn.compact
+    def __call__(self, x, train: bool):
+        c = self.channels
+        a = ConvBN3D(2 * c, 3, 2, impl=self.impl, name="conv1")(x, train)
+        b = ConvBN3D(2 * c, 3, 1, impl=self.impl, name="conv2")(a, train)
+        d = ConvBN3D(4 * c, 3, 2, impl=self.impl, name="conv3")(b, train)
+        e = ConvBN3D(4 * c, 3, 1, impl=self.impl, name="conv4")(d, train)
+        up1 = Conv3D(2 * c, 3, 2, transpose=True, impl=self.impl, name="conv5")(e)
+        f = nn.relu(batch_norm(train, "conv5_bn")(up1)
+                    + ConvBN3D(2 * c, 1, relu=False, name="redir2")(b, train))
+        up2 = Conv3D(c, 3, 2, transpose=True, impl=self.impl, name="conv6")(f)
+        return nn.relu(batch_norm(train, "conv6_bn")(up2)
+                       + ConvBN3D(c, 1, relu=False, name="redir1")(x, train))
+
+
+class Gamma(nn.Module):
+    """One scale's regulariser: volume [B, D, H, W, Cin] -> (C^A [B, D, H, W, c], cost [B, D, H, W])."""
+
+    channels: int = 32
+    impl: str = "fast"
+    remat: bool = False
+
+    @nn.compact
+    def __call__(self, vol, train: bool):
+        c = self.channels
+        x = ConvBN3D(c, impl=self.impl, name="pre0_0")(vol, train)
+        x = ConvBN3D(c, impl=self.impl, name="pre0_1")(x, train)
+        y = ConvBN3D(c, impl=self.impl, name="pre1_0")(x, train)
+        x = x + ConvBN3D(c, relu=False, impl=self.impl, name="pre1_1")(y, train)
+        hg_cls = nn.remat(Hourglass, static_argnums=(2,)) if self.remat else Hourglass
+        feat = hg_cls(c, self.impl, name="hourglass")(x, train)
+        h = ConvBN3D(c, impl=self.impl, name="head0")(feat, train)
+        cost = Conv3D(1, 3, impl=self.impl, name="head1")(h)[..., 0]
+        return feat, cost
+
+
+def upsample_volume(v: jax.Array) -> jax.Array:
+    """Trilinear x2 in D, H and W of [B, D, H, W, C]."""
+    B, D, H, W, C = v.shape
+    return jax.image.resize(v, (B, 2 * D, 2 * H, 2 * W, C), method="trilinear")
+
+
+def coarse_to_fine(gammas, volumes, train: bool):
+    """Runs the Gamma chain over volumes ordered coarse to fine; returns the costs, same order."""
+    prev = None
+    costs = []
+    for gamma, vol in zip(gammas, volumes):
+        x = vol if prev is None else jnp.concatenate([upsample_volume(prev), vol], axis=-1)
+        prev, cost = gamma(x, train)
+        costs.append(cost)
+    return costs

@@ -1,0 +1,270 @@
+"""Building blocks: 3-D convolutions in several equivalent forms, ConvBN layers, BasicBlock.
+
+Layouts: images NHWC, volumes NDHWC (`[B, D, H, W, C]`, disparity on the first spatial
+axis). Kernels are stored as `[kd, kh, kw, Cin, Cout]` whatever the implementation, so a
+checkpoint runs with any `conv3d_impl`.
+
+Why several forms (shared/reference/cpu-performance.md, measured on the project machine):
+XLA:CPU runs its own 3-D convolution at ~36 GFLOP/s but sends 2-D convolutions to YNNPACK
+(~100-140 GFLOP/s), runs `lax.conv_transpose` (an lhs-dilated conv) at 1-2 GFLOP/s, and
+the input gradient of a stride-2 conv is again lhs-dilated. So with `impl="fast"`:
+
+  3x3x3, stride 1   "dcat": pad D, stack the three depth taps on channels, fold D into the
+                    batch and run ONE 3x3 2-D conv (3C -> C_out).
+  3x3x3, stride 2   the strided lax conv forward (fast), with a custom VJP that takes the
+                    gradients of the equivalent space-to-depth form: a 2x2x2 stride-1 conv
+                    over 8C channels, itself run as a depth-stacked 2-D conv.
+  transposed, x2    "phase": one dense 2x2x2 stride-1 conv emitting the 8 output parities as
+                    channels, then depth-to-space.
+
+`impl="lax"` uses XLA's own convolutions (the reference forms; best on GPU). The tests check
+that the forms compute the same function and the same gradients.
+
+Transposed convolution semantics are PyTorch's `ConvTranspose3d(k=3, stride=2, padding=1,
+output_padding=1)`: out[2q] = w[1] x[q], out[2q+1] = w[0] x[q+1] + w[2] x[q] along each
+axis (x[n] = 0), so every size doubles exactly.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+IMPLS = ("fast", "lax")
+
+# GwcNet's initialisation: normal with He variance computed on the fan-out.
+he_fan_out = nn.initializers.variance_scaling(2.0, "fan_out", "normal")
+
+_DN3 = ("NDHWC", "DHWIO", "NDHWC")
+_DN2 = ("NHWC", "HWIO", "NHWC")
+
+
+def _check_impl(impl: str) -> None:
+    if impl not in IMPLS:
+        raise ValueError(f"conv3d_impl must be one of {IMPLS}, got {impl!r}")
+
+
+def _conv3d_depth_stacked(x: jax.Array, k: jax.Array, hw_padding) -> jax.Array:
+    """Stride-1 3-D conv with VALID depth: stack the kd depth taps on channels, one 2-D conv.
+
+    x: [B, D, H, W, C] (already padded in D as wanted); k: [kd, kh, kw, C, O].
+    Returns [B, D - kd + 1, H', W', O].
+    """
+    B, D, H, W, C = x.shape
+    kd, kh, kw, _, O = k.shape
+    Do = D - kd + 1
+    xc = jnp.concatenate([x[:, t : t + Do] for t in range(kd)], axis=-1) if kd > 1 else x
+    k2 = jnp.transpose(k, (1, 2, 0, 3, 4)).reshape(kh, kw, kd * C, O)
+    y = lax.conv_general_dilated(
+        xc.reshape(B * Do, H, W, kd * C), k2, (1, 1), hw_padding, dimension_numbers=_DN2,
+        precision=lax.Precision.HIGHEST,
+    )
+    return y.reshape(B, Do, y.shape[1], y.shape[2], O)
+
+
+def conv3d_s1(x: jax.Array, k: jax.Array, impl: str = "fast") -> jax.Array:
+    """3x3x3 (or any odd cube) stride-1 conv with SAME zero padding. x [B,D,H,W,C]."""
+    _check_impl(impl)
+    p = k.shape[0] // 2
+    if impl == "lax":
+        return lax.conv_general_dilated(x, k, (1, 1, 1), [(p, p)] * 3, dimension_numbers=_DN3,
+                                        precision=lax.Precision.HIGHEST)
+    xp = jnp.pad(x, ((0, 0), (p, p), (0, 0), (0, 0), (0, 0)))
+    return _conv3d_depth_stacked(xp, k, ((p, p), (p, p)))
+
+
+# Per-axis selection tensors mapping a 3-tap kernel to its 2-tap phase/space-to-depth forms.
+# Space-to-depth (stride-2 conv, padding 1): tap t of the pair, parity p -> kernel index 2t+p.
+_S2D = np.zeros((2, 2, 3), np.float32)  # [t, p, k]
+for _t in range(2):
+    for _p in range(2):
+        if 2 * _t + _p <= 2:
+            _S2D[_t, _p, 2 * _t + _p] = 1.0
+# Phase (transposed conv): output parity p, input tap t (x[q + t]) -> kernel index.
+_PHASE = np.zeros((2, 2, 3), np.float32)  # [p, t, k]
+_PHASE[0, 0, 1] = 1.0  # out[2q]   = w1 x[q]
+_PHASE[1, 0, 2] = 1.0  # out[2q+1] = w2 x[q] + ...
+_PHASE[1, 1, 0] = 1.0  #            ... + w0 x[q+1]
+
+
+def _check_even(x, what):
+    if any(s % 2 for s in x.shape[1:4]):
+        raise ValueError(
+            f"{what} needs even D, H, W, got volume shape {x.shape}: the input size must be a "
+            f"multiple of 64 (pad with geometry.pad_to_multiple)"
+        )
+
+
+def _conv3d_s2_lax(x, k):
+    return lax.conv_general_dilated(x, k, (2, 2, 2), [(1, 1)] * 3, dimension_numbers=_DN3,
+                                    precision=lax.Precision.HIGHEST)
+
+
+def _conv3d_s2_s2d(x, k):
+    """Stride-2 3x3x3 conv (padding 1) as a 2x2x2 stride-1 conv on space-to-depth input."""
+    B, D, H, W, C = x.shape
+    O = k.shape[-1]
+    xp = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (1, 1), (0, 0)))
+    Dz, Hz, Wz = (D + 2) // 2, (H + 2) // 2, (W + 2) // 2
+    z = xp.reshape(B, Dz, 2, Hz, 2, Wz, 2, C).transpose(0, 1, 3, 5, 2, 4, 6, 7)
+    z = z.reshape(B, Dz, Hz, Wz, 8 * C)
+    s = jnp.asarray(_S2D, k.dtype)
+    k2 = jnp.einsum("tpk,uql,vrm,klmco->tuvpqrco", s, s, s, k).reshape(2, 2, 2, 8 * C, O)
+    return _conv3d_depth_stacked(z, k2, ((0, 0), (0, 0)))
+
+
+@jax.custom_vjp
+def _conv3d_s2_hybrid(x, k):
+    return _conv3d_s2_lax(x, k)
+
+
+def _hybrid_fwd(x, k):
+    return _conv3d_s2_lax(x, k), (x, k)
+
+
+def _hybrid_bwd(res, g):
+    x, k = res
+    _, vjp = jax.vjp(_conv3d_s2_s2d, x, k)
+    return vjp(g)
+
+
+_conv3d_s2_hybrid.defvjp(_hybrid_fwd, _hybrid_bwd)
+
+
+def conv3d_s2(x: jax.Array, k: jax.Array, impl: str = "fast") -> jax.Array:
+    """3x3x3 stride-2 conv with padding 1 (every even size halves). x [B,D,H,W,C]."""
+    _check_impl(impl)
+    if k.shape[:3] != (3, 3, 3):
+        raise ValueError(f"conv3d_s2 supports 3x3x3 kernels, got {k.shape[:3]}")
+    _check_even(x, "a stride-2 3-D conv")
+    if impl == "lax":
+        return _conv3d_s2_lax(x, k)
+    return _conv3d_s2_hybrid(x, k)
+
+
+def _conv_transpose3d_lax(x, k):
+    # lhs-dilated correlation with the spatially flipped kernel; pads (1, 2) give 2n outputs.
+    return lax.conv_general_dilated(x, k[::-1, ::-1, ::-1], (1, 1, 1), [(1, 2)] * 3,
+                                    lhs_dilation=(2, 2, 2), dimension_numbers=_DN3,
+                                    precision=lax.Precision.HIGHEST)
+
+
+def _conv_transpose3d_phase(x, k):
+    B, D, H, W, C = x.shape
+    O = k.shape[-1]
+    xp = jnp.pad(x, ((0, 0), (0, 1), (0, 1), (0, 1), (0, 0)))
+    s = jnp.asarray(_PHASE, k.dtype)
+    kp = jnp.einsum("ptk,qul,rvm,klmio->tuvipqro", s, s, s, k).reshape(2, 2, 2, C, 8 * O)
+    y = _conv3d_depth_stacked(xp, kp, ((0, 0), (0, 0)))  # [B, D, H, W, 8 O]
+    y = y.reshape(B, D, H, W, 2, 2, 2, O).transpose(0, 1, 4, 2, 5, 3, 6, 7)
+    return y.reshape(B, 2 * D, 2 * H, 2 * W, O)
+
+
+def conv_transpose3d_s2(x: jax.Array, k: jax.Array, impl: str = "fast") -> jax.Array:
+    """PyTorch-style ConvTranspose3d(k=3, stride=2, padding=1, output_padding=1). k [3,3,3,Cin,Cout]."""
+    _check_impl(impl)
+    if k.shape[:3] != (3, 3, 3):
+        raise ValueError(f"conv_transpose3d_s2 supports 3x3x3 kernels, got {k.shape[:3]}")
+    if impl == "lax":
+        return _conv_transpose3d_lax(x, k)
+    return _conv_transpose3d_phase(x, k)
+
+
+class Conv3D(nn.Module):
+    """3-D convolution (kernel 1 or 3, stride 1 or 2) or x2 transposed convolution."""
+
+    features: int
+    kernel_size: int = 3
+    strides: int = 1
+    transpose: bool = False
+    use_bias: bool = False
+    impl: str = "fast"
+    kernel_init: Callable = he_fan_out
+
+    @nn.compact
+    def __call__(self, x):
+        ks = self.kernel_size
+        cin = x.shape[-1]
+        kernel = self.param("kernel", self.kernel_init, (ks, ks, ks, cin, self.features))
+        kernel = kernel.astype(x.dtype)
+        if self.transpose:
+            if ks != 3 or self.strides != 2:
+                raise ValueError("transposed Conv3D supports kernel 3, stride 2 only")
+            y = conv_transpose3d_s2(x, kernel, self.impl)
+        elif ks == 1:
+            if self.strides != 1:
+                raise ValueError("1x1x1 Conv3D supports stride 1 only")
+            y = jnp.einsum("bdhwc,co->bdhwo", x, kernel[0, 0, 0], precision=lax.Precision.HIGHEST)
+        elif self.strides == 1:
+            y = conv3d_s1(x, kernel, self.impl)
+        elif self.strides == 2:
+            y = conv3d_s2(x, kernel, self.impl)
+        else:
+            raise ValueError(f"Conv3D strides must be 1 or 2, got {self.strides}")
+        if self.use_bias:
+            y = y + self.param("bias", nn.initializers.zeros, (self.features,)).astype(y.dtype)
+        return y
+
+
+def batch_norm(train: bool, name: str | None = None) -> nn.BatchNorm:
+    # PyTorch momentum 0.1 <-> Flax momentum 0.9 (decay of the running average).
+    return nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=1e-5, name=name)
+
+
+class ConvBN3D(nn.Module):
+    """Conv3D without bias, BatchNorm, optional ReLU."""
+
+    features: int
+    kernel_size: int = 3
+    strides: int = 1
+    transpose: bool = False
+    relu: bool = True
+    impl: str = "fast"
+
+    @nn.compact
+    def __call__(self, x, train: bool):
+        x = Conv3D(self.features, self.kernel_size, self.strides, self.transpose, impl=self.impl,
+                   name="conv")(x)
+        x = batch_norm(train, "bn")(x)
+        return nn.relu(x) if self.relu else x
+
+
+class ConvBN2D(nn.Module):
+    """Conv2D without bias (He fan-out init), BatchNorm, optional ReLU."""
+
+    features: int
+    kernel_size: int = 3
+    strides: int = 1
+    dilation: int = 1
+    relu: bool = True
+
+    @nn.compact
+    def __call__(self, x, train: bool):
+        pad = self.dilation * (self.kernel_size // 2)
+        x = nn.Conv(self.features, (self.kernel_size,) * 2, strides=self.strides,
+                    padding=((pad, pad), (pad, pad)), kernel_dilation=self.dilation,
+                    use_bias=False, kernel_init=he_fan_out, name="conv")(x)
+        x = batch_norm(train, "bn")(x)
+        return nn.relu(x) if self.relu else x
+
+
+class BasicBlock(nn.Module):
+    """GwcNet's BasicBlock: ConvBN+ReLU, ConvBN, plus the (projected) input; no final ReLU."""
+
+    features: int
+    strides: int = 1
+    dilation: int = 1
+
+    @nn.compact
+    def __call__(self, x, train: bool):
+        y = ConvBN2D(self.features, 3, self.strides, self.dilation, relu=True, name="conv1")(x, train)
+        y = ConvBN2D(self.features, 3, 1, self.dilation, relu=False, name="conv2")(y, train)
+        if self.strides != 1 or x.shape[-1] != self.features:
+            x = ConvBN2D(self.features, 1, self.strides, relu=False, name="downsample")(x, train)
+        return x + y
+

@@ -1,0 +1,239 @@
+"""The StereoDiffuer network: stereo part, SAP, cross-attention, condition, denoiser.
+
+Conventions: images NHWC in [-1, 1]; H and W multiples of 64; volumes NDHWC; disparities
+positive, left-referenced, in full-resolution pixels. Scale index k = 0, 1, 2 is coarsest
+(H/16) to finest (H/4), the order of the paper's loss weights (0.5, 0.7, 1.0).
+
+`StereoDiffuer.__call__` runs the stereo part and builds the collaborative condition for
+all three scales; `StereoDiffuer.denoise` is the y0-predicting U-Net call the sampler and
+the training step use. Both are methods of one module so they share one variable tree.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Mapping
+
+import flax.linen as nn
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from stereodiff_jax.models.aggregation import Gamma, coarse_to_fine
+from stereodiff_jax.models.attention import ConfidenceCrossAttention
+from stereodiff_jax.models.cost_volume import avg_pool, combined_volume
+from stereodiff_jax.models.features import FeatureExtractor
+from stereodiff_jax.models.regression import (
+    normalize_disparity,
+    resize_map,
+    soft_argmin,
+    upsample_disparity,
+)
+from stereodiff_jax.models.sap import SAP
+from stereodiff_jax.models.unet import ConditionalUNet
+
+NUM_SCALES = 3
+SIZE_MULTIPLE = 64
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    """Architecture hyper-parameters (hashable, so it can be a static jit argument).
+
+    Defaults are the full paper configuration (architecture.md section 1).
+    """
+
+    max_disp: int = 192
+    stem_channels: int = 32
+    channels: tuple = (32, 64, 128, 128)
+    blocks: tuple = (3, 16, 3, 3)
+    concat_hidden: int = 128
+    concat_channels: int = 12
+    num_groups: int = 40
+    gamma_channels: int = 32
+    sap_input: str = "l4"  # "l4" (layer4, 128 ch) or "gwc" (the 320-ch concatenation)
+    sap_scale_by_n: bool = True
+    use_ssb: bool = True
+    use_csb: bool = True
+    key_dim: int = 32
+    num_heads: int = 4
+    cond_channels: int = 32
+    attention_residual: bool = True
+    unet_base: int = 32
+    unet_mults: tuple = (1, 2, 4, 8)
+    unet_res_blocks: int = 2
+    unet_groups: int = 16
+    time_dim: int = 32
+    time_hidden: int = 128
+    residual_y0: bool = True
+    stop_grad_dini: bool = False
+    refine_stride: int = 1
+    conv3d_impl: str = "fast"
+    remat: bool = False
+
+    def __post_init__(self):
+        if self.max_disp % SIZE_MULTIPLE:
+            raise ValueError(
+                f"max_disp={self.max_disp} must be a multiple of 64: the H/16 volume has "
+                f"max_disp/16 planes, which its hourglass halves twice"
+            )
+        if self.refine_stride not in (1, 2, 4):
+            raise ValueError(f"refine_stride must be 1, 2 or 4, got {self.refine_stride}")
+        if self.sap_input not in ("l4", "gwc"):
+            raise ValueError(f"sap_input must be 'l4' or 'gwc', got {self.sap_input!r}")
+        gwc = self.channels[1] + self.channels[2] + self.channels[3]
+        if gwc % self.num_groups:
+            raise ValueError(f"gwc feature of {gwc} channels does not split into "
+                             f"{self.num_groups} groups")
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "ModelConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise ValueError(f"unknown model config fields: {sorted(unknown)}")
+        kw = {k: (tuple(v) if isinstance(v, (list, tuple)) else v) for k, v in d.items()}
+        return cls(**kw)
+
+    @property
+    def sap_channels(self) -> int:
+        c = self.channels
+        return c[3] if self.sap_input == "l4" else c[1] + c[2] + c[3]
+
+
+@flax.struct.dataclass
+class StereoOutputs:
+    """What the network returns, the same structure in training and evaluation."""
+
+    disp_init: jax.Array  # [K=3, B, H, W] initial disparities, full-res pixels, k=0 coarsest
+    confidence: tuple  # K arrays [B, H/2^(s+1), W/2^(s+1)]: peak probability per scale
+    condition: jax.Array  # [K, B, H/r, W/r, cond_channels + 1]: Cat(C'^k, norm(D_ini^k))
+    saliency: jax.Array  # [B, H/4, W/4, sap_channels]: the SAP map S of the left image
+
+
+class StereoDiffuer(nn.Module):
+    cfg: ModelConfig
+
+    def setup(self):
+        c = self.cfg
+        self.features = FeatureExtractor(c.stem_channels, c.channels, c.blocks,
+                                         c.concat_channels, c.concat_hidden)
+        self.gammas = [Gamma(c.gamma_channels, c.conv3d_impl, c.remat, name=f"gamma{k}")
+                       for k in range(NUM_SCALES)]
+        self.sap = SAP(c.sap_channels, c.sap_scale_by_n, c.use_ssb, c.use_csb)
+        self.cross_attention = ConfidenceCrossAttention(c.key_dim, c.num_heads, c.cond_channels,
+                                                        c.attention_residual)
+        self.unet = ConditionalUNet(c.unet_base, c.unet_mults, c.unet_res_blocks, c.unet_groups,
+                                    c.time_dim, c.time_hidden, c.remat)
+
+    def __call__(self, left, right, train: bool = False) -> StereoOutputs:
+        """left, right [B, H, W, 3] in [-1, 1] -> StereoOutputs."""
+        c = self.cfg
+        if left.shape != right.shape:
+            raise ValueError(f"left {left.shape} and right {right.shape} differ")
+        B, H, W, _ = left.shape
+        if H % SIZE_MULTIPLE or W % SIZE_MULTIPLE:
+            raise ValueError(f"input {H} x {W} is not a multiple of 64: pad with "
+                             f"geometry.pad_to_multiple(x, 64)")
+        # Both views through the shared extractor in one batch (BatchNorm sees 2B images).
+        g, cf, l4 = self.features(jnp.concatenate([left, right], axis=0), train)
+        gl, gr = g[:B], g[B:]
+        cl, cr = cf[:B], cf[B:]
+
+        volumes = []
+        for k in range(NUM_SCALES):  # k = 0 coarsest (pool 4) ... 2 finest (pool 1)
+            f = 2 ** (NUM_SCALES - 1 - k)
+            dk = c.max_disp // (4 * f)
+            volumes.append(combined_volume(avg_pool(gl, f), avg_pool(gr, f), avg_pool(cl, f),
+                                           avg_pool(cr, f), dk, c.num_groups))
+        costs = coarse_to_fine(self.gammas, volumes, train)
+
+        disp_init, conf = [], []
+        for cost in costs:
+            d, p = soft_argmin(cost)
+            disp_init.append(upsample_disparity(d, H, W))
+            conf.append(p)
+        disp_init = jnp.stack(disp_init)  # [K, B, H, W]
+
+        feat = l4[:B] if c.sap_input == "l4" else gl
+        s = self.sap(feat)  # [B, H/4, W/4, C]
+        h4, w4 = s.shape[1], s.shape[2]
+        # One cross-attention call for the three confidence maps (scales stacked on batch).
+        conf_q = jnp.concatenate([resize_map(p, h4, w4) for p in conf], axis=0)
+        s_rep = jnp.concatenate([s] * NUM_SCALES, axis=0)
+        cprime = self.cross_attention(s_rep, conf_q)  # [K B, h4, w4, cond]
+        hr, wr = H // c.refine_stride, W // c.refine_stride
+        cprime = resize_map(cprime, hr, wr).reshape(NUM_SCALES, B, hr, wr, -1)
+        dini = jax.lax.stop_gradient(disp_init) if c.stop_grad_dini else disp_init
+        dnorm = normalize_disparity(dini, c.max_disp).reshape(NUM_SCALES * B, H, W)
+        dnorm = resize_map(dnorm, hr, wr).reshape(NUM_SCALES, B, hr, wr, 1)
+        condition = jnp.concatenate([cprime, dnorm], axis=-1)
+        return StereoOutputs(disp_init=disp_init, confidence=tuple(conf), condition=condition,
+                             saliency=s)
+
+    def init_all(self, left, right, train: bool = False):
+        """Runs both methods once, so `init` creates every variable."""
+        out = self(left, right, train)
+        cond = out.condition[-1]
+        y = jnp.zeros(cond.shape[:-1], cond.dtype)
+        j = jnp.zeros((cond.shape[0],), jnp.int32)
+        return out, self.denoise(y, j, cond)
+
+    def denoise(self, y, j, cond):
+        """y0_hat = f_theta(y^[j], j, x): y [N, h, w], j [N] int32, cond [N, h, w, Cc + 1].
+
+        With `residual_y0` the U-Net predicts a correction to norm(D_ini), the condition's
+        last channel (architecture.md 1.10); the model still outputs y0_hat.
+        """
+        out = self.unet(y, j, cond)
+        if self.cfg.residual_y0:
+            out = cond[..., -1] + out
+        return out
+
+
+def _init_inputs(cfg: ModelConfig, height: int, width: int, batch: int):
+    if height % SIZE_MULTIPLE or width % SIZE_MULTIPLE:
+        raise ValueError(f"init size {height} x {width} must be a multiple of 64")
+    x = jnp.zeros((batch, height, width, 3), jnp.float32)
+    return x, x
+
+
+def init_model_variables(cfg: ModelConfig, key: jax.Array, height: int, width: int,
+                         batch: int = 1) -> dict:
+    """Initialises every variable (stereo part, SAP, attention, U-Net) at the given size."""
+    model = StereoDiffuer(cfg)
+    left, right = _init_inputs(cfg, height, width, batch)
+    # Compiled, because running the initialisers op by op takes tens of seconds.
+    init = jax.jit(lambda k: model.init(k, left, right, method=StereoDiffuer.init_all))
+    return flax.core.unfreeze(init(key))
+
+
+def abstract_variables(cfg: ModelConfig, height: int = 256, width: int = 512, batch: int = 1):
+    """The variable tree as ShapeDtypeStructs (`jax.eval_shape`; nothing is allocated)."""
+    return jax.eval_shape(lambda k: init_model_variables(cfg, k, height, width, batch),
+                          jax.random.PRNGKey(0))
+
+
+def count_params(tree) -> int:
+    """Number of scalars in a (possibly abstract) pytree."""
+    return int(sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(tree)))
+
+
+COMPONENTS = {
+    "backbone": ("features",),
+    "regularization": tuple(f"gamma{k}" for k in range(NUM_SCALES)),
+    "sap_attention": ("sap", "cross_attention"),
+    "unet": ("unet",),
+}
+
+
+def param_breakdown(params: Mapping) -> dict:
+    """Parameter counts per component (backbone, regularization, sap_attention, unet, total)."""
+    out = {}
+    for name, keys in COMPONENTS.items():
+        out[name] = sum(count_params(params[k]) for k in keys if k in params)
+    out["total"] = count_params(params)
+    if out["total"] != sum(out[n] for n in COMPONENTS):
+        raise AssertionError(f"unassigned parameters: top-level keys {sorted(params)}")
+    return out

@@ -1,0 +1,167 @@
+"""Train state, optimiser and the pure, jit-compiled training step.
+
+One step (architecture.md 1.14): run the stereo part (BatchNorm on batch statistics),
+build the conditions of the refined scales, draw one schedule index and one noise field per
+example and per refined scale, noise the target in closed form, make ONE U-Net call on the
+stacked [K' B] batch, and minimise the six-term loss with Adam.
+
+Target: y0 = norm(clip(gt, 0, D)); where gt is invalid the target is filled with
+stop_gradient(norm(D_ini^k)) so the forward process sees a dense map (those pixels are
+not in the loss).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any
+
+import flax.core
+import jax
+import jax.numpy as jnp
+import ml_collections
+import optax
+from flax.training import train_state
+
+from stereodiff_jax import schedule as sched_lib
+from stereodiff_jax.config_utils import model_config
+from stereodiff_jax.losses import stereodiffuer_loss, training_valid_mask
+from stereodiff_jax.models.cost_volume import avg_pool
+from stereodiff_jax.models.regression import (
+    denormalize_disparity,
+    normalize_disparity,
+    resize_map,
+)
+from stereodiff_jax.models.stereodiffuer import ModelConfig, StereoDiffuer, init_model_variables
+
+
+class TrainState(train_state.TrainState):
+    batch_stats: Any = None
+
+
+@dataclasses.dataclass(frozen=True)
+class StepSettings:
+    """The static part of a training step (hashable)."""
+
+    model: ModelConfig
+    num_timesteps: int = 1000
+    cosine_s: float = 0.008
+    refine_scales: tuple = (0, 1, 2)
+    loss_weights: tuple = (0.5, 0.7, 1.0)
+
+    @classmethod
+    def from_config(cls, config: ml_collections.ConfigDict) -> "StepSettings":
+        scales = tuple(int(k) for k in config.diffusion.train_refine_scales)
+        if not scales or any(k not in (0, 1, 2) for k in scales) or len(set(scales)) != len(scales):
+            raise ValueError(f"diffusion.train_refine_scales must be distinct values of (0, 1, 2), "
+                             f"got {scales}")
+        return cls(model=model_config(config),
+                   num_timesteps=int(config.diffusion.num_timesteps),
+                   cosine_s=float(config.diffusion.cosine_s),
+                   refine_scales=scales,
+                   loss_weights=tuple(float(w) for w in config.train.loss_weights))
+
+
+def learning_rate_schedule(config: ml_collections.ConfigDict) -> optax.Schedule:
+    """Piecewise constant: lr multiplied by lr_decay once the 0-based epoch reaches each boundary."""
+    t = config.train
+    bounds = {int(e) * int(t.steps_per_epoch): float(t.lr_decay) for e in t.lr_boundaries_epochs}
+    return optax.piecewise_constant_schedule(float(t.learning_rate), bounds)
+
+
+def make_optimizer(config: ml_collections.ConfigDict) -> optax.GradientTransformation:
+    t = config.train
+    return optax.inject_hyperparams(optax.adam)(
+        learning_rate=learning_rate_schedule(config), b1=float(t.adam_b1), b2=float(t.adam_b2))
+
+
+def create_train_state(config: ml_collections.ConfigDict, key: jax.Array) -> TrainState:
+    """Initialises parameters at the config's crop size and the Adam state."""
+    cfg = model_config(config)
+    h, w = config.train.crop_size
+    variables = init_model_variables(cfg, key, int(h), int(w))
+    return TrainState.create(
+        apply_fn=StereoDiffuer(cfg).apply,
+        params=variables["params"],
+        batch_stats=variables.get("batch_stats", flax.core.FrozenDict()),
+        tx=make_optimizer(config),
+    )
+
+
+def normalize_images(x: jax.Array) -> jax.Array:
+    """uint8 [0, 255] (or float in [0, 255]) -> float32 [-1, 1]."""
+    return x.astype(jnp.float32) / 127.5 - 1.0
+
+
+def compute_loss(params, batch_stats, batch, key, settings: StepSettings, train: bool = True):
+    """Forward pass and loss; returns (loss, (metrics, new_batch_stats))."""
+    cfg = settings.model
+    model = StereoDiffuer(cfg)
+    left, right = normalize_images(batch["left"]), normalize_images(batch["right"])
+    gt = batch["disp"].astype(jnp.float32)
+    valid = training_valid_mask(gt, cfg.max_disp, batch.get("valid"))
+    variables = {"params": params, "batch_stats": batch_stats}
+    if train:
+        out, updates = model.apply(variables, left, right, train=True, mutable=["batch_stats"])
+        new_stats = updates["batch_stats"]
+    else:
+        out = model.apply(variables, left, right, train=False)
+        new_stats = batch_stats
+    B, H, W = gt.shape
+    ks = settings.refine_scales
+    kb = len(ks) * B
+    r = cfg.refine_stride
+    hr, wr = H // r, W // r
+
+    gt_norm = normalize_disparity(jnp.clip(jnp.where(valid, gt, 0.0), 0.0, cfg.max_disp), cfg.max_disp)
+    dini = out.disp_init[jnp.asarray(ks)]  # [K', B, H, W]
+    fill = jax.lax.stop_gradient(normalize_disparity(dini, cfg.max_disp))
+    y0 = jnp.where(valid[None], gt_norm[None], fill).reshape(kb, H, W)
+    if r > 1:
+        y0 = avg_pool(y0[..., None], r)[..., 0]
+    cond = out.condition[jnp.asarray(ks)].reshape(kb, hr, wr, -1)
+
+    schedule = sched_lib.cosine_schedule(settings.num_timesteps, settings.cosine_s)
+    kj, ke = jax.random.split(key)
+    j = jax.random.randint(kj, (kb,), 0, settings.num_timesteps, dtype=jnp.int32)
+    eps = jax.random.normal(ke, y0.shape, y0.dtype)
+    y_j = sched_lib.q_sample(schedule, y0, j, eps)
+    y0_hat = model.apply(variables, y_j, j, cond, method=StereoDiffuer.denoise)
+    d_ref = denormalize_disparity(resize_map(y0_hat, H, W), cfg.max_disp).reshape(len(ks), B, H, W)
+
+    loss, terms = stereodiffuer_loss(out.disp_init, d_ref, gt, valid, refine_scales=ks,
+                                     weights=settings.loss_weights)
+    finest = out.disp_init.shape[0] - 1
+    nvalid = jnp.maximum(jnp.sum(valid), 1)
+    metrics = dict(terms)
+    metrics["loss"] = loss
+    metrics["epe_init"] = jnp.sum(jnp.where(valid, jnp.abs(out.disp_init[finest] - gt), 0)) / nvalid
+    if finest in ks:
+        row = ks.index(finest)
+        metrics["epe_ref_teacher_forced"] = (
+            jnp.sum(jnp.where(valid, jnp.abs(d_ref[row] - gt), 0)) / nvalid)
+    metrics["valid_fraction"] = jnp.mean(valid.astype(jnp.float32))
+    return loss, (metrics, new_stats)
+
+
+def train_step(state: TrainState, batch: dict, key: jax.Array, *, settings: StepSettings):
+    """One optimiser step. Pure: (state, batch, key) -> (new state, metrics).
+
+    batch: left/right uint8 [B, H, W, 3], disp float32 [B, H, W], valid bool [B, H, W].
+    The step number is folded into `key`, so one base key serves a whole run.
+    """
+    key = jax.random.fold_in(key, state.step)
+    grad_fn = jax.value_and_grad(compute_loss, has_aux=True)
+    (loss, (metrics, new_stats)), grads = grad_fn(state.params, state.batch_stats, batch, key,
+                                                  settings)
+    new_state = state.apply_gradients(grads=grads, batch_stats=new_stats)
+    metrics = dict(metrics)
+    metrics["grad_norm"] = optax.tree.norm(grads)
+    metrics["lr"] = state.opt_state.hyperparams["learning_rate"]
+    return new_state, metrics
+
+
+def jit_train_step(settings: StepSettings, **jit_kwargs):
+    """`train_step` compiled once with the static settings bound; the state is donated."""
+    return jax.jit(functools.partial(train_step, settings=settings), donate_argnums=(0,),
+                   **jit_kwargs)
