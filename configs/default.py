@@ -73,4 +73,22 @@ def get_config() -> ml_collections.ConfigDict:
     t.keep_checkpoints = 3
     t.log_every_steps = 50
     t.eval_every_steps = 5000
+    t.init_from = ""  # checkpoint folder of the previous stage (params + batch_stats only)
+
+    da = c.data = ml_collections.ConfigDict()
+    # Training source: synthetic | sceneflow | kitti2015 | kitti2012 | kitti_mix | tfds
+    da.train = "sceneflow"
+    da.val = "sceneflow"  # validation source (a split held out from training)
+    da.val_size = 16  # pairs used by periodic validation (0 disables it)
+    da.sceneflow_root = ""  # folder with FlyingThings3D/, Monkaa/, Driving/
+    da.sceneflow_list = ""  # optional GwcNet-style list file (overrides the tree search)
+    da.sceneflow_passes = ("frames_finalpass",)
+    da.kitti2015_root = ""  # folder with training/ and testing/
+    da.kitti2012_root = ""
+    da.tfds_name = ""  # a packed dataset (stereodiff_jax.data.tfds_pack)
+    da.tfds_dir = ""
+    da.synthetic_size = 20000  # procedural pairs in the synthetic training set
+    da.synthetic_hw = (320, 640)  # rendered size; random crops of train.crop_size are taken
+    da.synthetic_seed = 0  # training scenes; validation uses synthetic_seed + 1
+    da.worker_count = 0  # grain worker processes (0 = in the training process)
     return c

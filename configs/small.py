@@ -29,14 +29,23 @@ def get_config():
     m.unet_groups = 8
     m.time_dim = 16
     m.time_hidden = 64
+    # On 2 CPU cores the three refined maps triple the U-Net cost of a step; the demo refines
+    # only the finest scale in training (the option of architecture.md 1.13). The loss keeps
+    # all three initial terms. Set (0, 1, 2) for the paper's six-term loss.
+    c.diffusion.train_refine_scales = (2,)
     t = c.train
     t.batch_size = 2
     t.crop_size = (128, 256)
     t.lr_boundaries_epochs = ()
     t.num_epochs = 1
-    t.steps_per_epoch = 600
-    t.num_steps = 600
+    t.steps_per_epoch = 400
+    t.num_steps = 400  # the demo budget: about 11 minutes of training on 2 CPU cores
     t.checkpoint_every_steps = 100
     t.log_every_steps = 10
     t.eval_every_steps = 200
+    da = c.data
+    da.train = "synthetic"
+    da.val = "synthetic"
+    da.val_size = 4
+    da.synthetic_hw = (160, 320)
     return c

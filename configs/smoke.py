@@ -30,4 +30,7 @@ def get_config():
     t.checkpoint_every_steps = 10
     t.log_every_steps = 5
     t.eval_every_steps = 10
+    c.data.synthetic_size = 16
+    c.data.synthetic_hw = (64, 128)
+    c.data.val_size = 1
     return c

@@ -1,8 +1,13 @@
-"""The main job on the embedded default (`make demo`).
+"""The main job on the embedded default (`make demo`): train, evaluate, report.
 
-Runs what needs nothing downloaded: the OpenCV SGBM baseline on the bundled Middlebury 2014
-pair (skimage.data.stereo_motorcycle), scored with the project's metrics, and the sparse
-reverse sampler on a closed-form denoiser. Writes runs/demo/report.{md,json} and a figure.
+1. Trains `configs/small.py` on the procedural synthetic dataset for the config's step
+   budget (sized to about 15 minutes on 2 CPU cores), checkpointing to runs/demo/checkpoints.
+   Running the demo again resumes (or, when finished, skips) the training.
+2. Evaluates the final model on held-out synthetic pairs (another seed) and on the bundled
+   real Middlebury 2014 Motorcycle pair, next to OpenCV SGBM, with the paper's metrics.
+3. Writes runs/demo/report.md, runs/demo/report.json (dataset -> initial / refined / sgbm ->
+   metric names of `metrics.disparity_errors`, pooled over all valid pixels; the per-region,
+   pooled and per-image details under "details") and figure PNGs.
 """
 
 from __future__ import annotations
@@ -10,65 +15,77 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import time
 
-import numpy as np
+_REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def main(argv=None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--out", default="runs/demo", help="output folder")
-    args = parser.parse_args(argv)
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--out", default="runs/demo", help="run and report folder")
+    ap.add_argument("--config", default=os.path.join(_REPO, "configs", "small.py"))
+    ap.add_argument("--train_steps", type=int, default=None, help="override the step budget")
+    ap.add_argument("--eval_pairs", type=int, default=8, help="held-out synthetic pairs")
+    ap.add_argument("--steps", type=int, default=None, help="reverse diffusion steps")
+    args = ap.parse_args(argv)
 
     import jax
-    import jax.numpy as jnp
-    import skimage.data
+    from absl import logging
 
-    from stereodiff_jax import baselines, metrics, schedule, viz
-    from stereodiff_jax.sampler import reverse_sample
+    logging.set_verbosity(logging.WARNING)  # orbax logs every save at INFO
 
+    from stereodiff_jax import evaluation
+    from stereodiff_jax.config_utils import load_config
+    from stereodiff_jax.data.datasets import BundledMiddlebury
+    from stereodiff_jax.data.synthetic import SyntheticStereo
+    from stereodiff_jax.trainer import train
+
+    config = load_config(args.config)
+    if args.train_steps is not None:
+        config.train.num_steps = args.train_steps
     os.makedirs(args.out, exist_ok=True)
-    left, right, gt = skimage.data.stereo_motorcycle()
-    max_disp = 64
-    valid = metrics.finite_mask(gt, max_disp=max_disp)
-    gt0 = np.where(valid, gt, 0.0)
-    sgbm = baselines.sgbm(left, right, max_disp=max_disp)
-    edge, non_edge = metrics.edge_region_masks(gt0, max_disp=max_disp)
-    report = {"middlebury_motorcycle": {"sgbm": {
-        region: metrics.disparity_errors(sgbm, gt0, m)
-        for region, m in (("all", valid), ("edge", edge), ("non_edge", non_edge))}}}
-    viz.write_side_by_side(os.path.join(args.out, "middlebury_sgbm.png"), left, sgbm, gt0, valid,
-                           max_disp=max_disp, title="SGBM")
+    t0 = time.perf_counter()
+    result = train(config, args.out)
+    train_s = time.perf_counter() - t0
+    variables = {"params": result.state.params, "batch_stats": result.state.batch_stats}
 
-    sched = schedule.cosine_schedule()
-    y0 = jnp.asarray(gt0 / max_disp * 2 - 1, jnp.float32)[None]
-    noise = jax.random.normal(jax.random.PRNGKey(0), y0.shape)
-    sampler = {}
-    for n in (1, 2, 4, 8, 12):
-        idx = schedule.sampling_indices(n)
-        y_init = schedule.q_sample(sched, y0, jnp.full((1,), max(idx), jnp.int32), noise)
-        out = reverse_sample(lambda y, j, c: schedule.y0_from_noise(sched, y, j, c), sched, idx,
-                             y_init, noise)
-        sampler[str(n)] = {"indices": list(idx),
-                           "max_abs_error_vs_y0": float(jnp.max(jnp.abs(out - y0)))}
-    report["sampler_noise_oracle"] = sampler
-
+    hw = tuple(config.data.synthetic_hw)
+    held_out = SyntheticStereo(size=args.eval_pairs, height=hw[0], width=hw[1],
+                               max_disp=float(config.model.max_disp),
+                               seed=int(config.data.synthetic_seed) + 1)
+    figs = os.path.join(args.out, "figures")
+    t1 = time.perf_counter()
+    reports = {
+        "synthetic_heldout": evaluation.evaluate_source(
+            variables, config, held_out, name="synthetic", num_steps=args.steps, out_dir=figs,
+            num_figures=2),
+        "middlebury_motorcycle": evaluation.evaluate_source(
+            variables, config, BundledMiddlebury(), name="middlebury_motorcycle",
+            num_steps=args.steps, out_dir=figs, num_figures=1, runtime_steps=(1, 2, 4, 8, 12)),
+    }
+    eval_s = time.perf_counter() - t1
+    full = {name: dict(evaluation.headline(r), details=r) for name, r in reports.items()}
+    full["run"] = {"config": os.path.relpath(args.config, _REPO), "train_steps": result.step,
+                   "train_seconds_this_call": train_s, "eval_seconds": eval_s,
+                   "device": str(jax.devices()[0].device_kind),
+                   "checkpoints": os.path.join(args.out, "checkpoints")}
     with open(os.path.join(args.out, "report.json"), "w") as f:
-        json.dump(report, f, indent=2)
-    r = report["middlebury_motorcycle"]["sgbm"]
-    lines = ["# stereodiff-jax demo report", "",
-             "Middlebury 2014 Motorcycle (bundled, 741 x 500), OpenCV SGBM, max disparity 64:", "",
-             "| region | EPE (px) | bad-1 (%) | bad-3 (%) | D1 (%) |", "|---|---|---|---|---|"]
-    for region, v in r.items():
-        lines.append(f"| {region} | {v['epe']:.3f} | {100 * v['bad_1px']:.2f} | "
-                     f"{100 * v['bad_3px']:.2f} | {100 * v['d1']:.2f} |")
-    lines += ["", "Sparse sampler with a noise-oracle denoiser (must recover y0 exactly):", ""]
-    for n, v in sampler.items():
-        lines.append(f"- {n} steps {v['indices']}: max |y0_hat - y0| = {v['max_abs_error_vs_y0']:.2e}")
+        json.dump(full, f, indent=2)
+
+    md = ["# stereodiff-jax demo report", "",
+          f"Config `{full['run']['config']}`, {result.step} training steps on procedural "
+          f"synthetic pairs ({config.train.batch_size} x {config.train.crop_size[0]} x "
+          f"{config.train.crop_size[1]} crops), {config.diffusion.num_steps} reverse steps. "
+          f"Training took {train_s:.0f} s in this call, evaluation {eval_s:.0f} s "
+          f"({full['run']['device']}).", ""]
+    for name, r in reports.items():
+        md.append(evaluation.format_tables(name, r))
+    md += ["Figures (input, initial, refined, ground truth, errors, SGBM): `figures/`.", ""]
     with open(os.path.join(args.out, "report.md"), "w") as f:
-        f.write("\n".join(lines) + "\n")
-    print("\n".join(lines))
-    print(f"\nreport written to {os.path.abspath(os.path.join(args.out, 'report.md'))}")
-    return report
+        f.write("\n".join(md))
+    print("\n".join(md))
+    print(f"report written to {os.path.abspath(os.path.join(args.out, 'report.md'))}")
+    return full
 
 
 if __name__ == "__main__":

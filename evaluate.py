@@ -1,0 +1,161 @@
+"""Evaluate a checkpoint, or predict the disparity of your own pair.
+
+Dataset mode (prints the paper's tables, writes report.json and figures to --out):
+    python evaluate.py --checkpoint runs/small/checkpoints --dataset synthetic --out runs/eval
+    python evaluate.py --checkpoint CKPT --dataset kitti2015 --root /data/kitti2015 --split val
+    python evaluate.py --checkpoint CKPT --dataset sceneflow --root /data/sceneflow --steps 12
+
+Own-pair mode (any image size):
+    python evaluate.py --checkpoint CKPT --left L.png --right R.png --out DIR
+writes DIR/disparity.pfm (refined), DIR/initial.pfm, DIR/disparity.png (16-bit KITTI
+format) and DIR/disparity_color.png.
+
+KITTI submission: --dataset kitti2015 --split test --kitti_submission DIR writes
+DIR/disp_0/NNNNNN_10.png at the original image sizes.
+
+Without --checkpoint the model is randomly initialised from --config (a smoke check only).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+
+def _parse(argv):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--checkpoint", help="checkpoint folder (a run's checkpoints/ or workdir)")
+    ap.add_argument("--config", help="config file; default: the config saved with the checkpoint")
+    ap.add_argument("--dataset", default=None, choices=[
+        "synthetic", "middlebury_bundled", "sceneflow", "kitti2015", "kitti2012", "middlebury",
+        "eth3d"])
+    ap.add_argument("--root", default="", help="dataset root folder")
+    ap.add_argument("--split", default=None, help="split (train/val/test/training...)")
+    ap.add_argument("--steps", type=int, default=None, help="reverse diffusion steps")
+    ap.add_argument("--max_pairs", type=int, default=None)
+    ap.add_argument("--num_figures", type=int, default=4)
+    ap.add_argument("--runtime_steps", default="", help="e.g. 1,2,4,8,12: time predict per pair")
+    ap.add_argument("--no_sgbm", action="store_true")
+    ap.add_argument("--left")
+    ap.add_argument("--right")
+    ap.add_argument("--kitti_submission", default=None)
+    ap.add_argument("--out", default="runs/eval")
+    return ap.parse_args(argv)
+
+
+def load_model(args):
+    import jax
+
+    from stereodiff_jax import inference
+    from stereodiff_jax.checkpoint import check_compatible, restore_variables
+    from stereodiff_jax.config_utils import load_config
+
+    if args.checkpoint:
+        variables, config = restore_variables(args.checkpoint)
+        if args.config:
+            explicit = load_config(args.config)
+            check_compatible(config.to_dict(), explicit.to_dict(), args.checkpoint)
+            config = explicit
+        return variables, config
+    if not args.config:
+        raise SystemExit("give --checkpoint (or --config for a randomly initialised model)")
+    print("warning: no --checkpoint, using a randomly initialised model", file=sys.stderr)
+    config = load_config(args.config)
+    return inference.init_variables(config, jax.random.PRNGKey(0)), config
+
+
+def make_source(args, config):
+    from stereodiff_jax.data import datasets
+    from stereodiff_jax.data.synthetic import SyntheticStereo
+
+    d = args.dataset
+    if d == "synthetic":
+        hw = tuple(config.data.synthetic_hw)
+        return SyntheticStereo(size=args.max_pairs or 8, height=hw[0], width=hw[1],
+                               max_disp=float(config.model.max_disp),
+                               seed=int(config.data.synthetic_seed) + 1)
+    if d == "middlebury_bundled":
+        return datasets.BundledMiddlebury()
+    if d == "sceneflow":
+        return datasets.SceneFlow(args.root, args.split or "test")
+    if d == "kitti2015":
+        return datasets.Kitti2015(args.root, args.split or "val")
+    if d == "kitti2012":
+        return datasets.Kitti2012(args.root, args.split or "val")
+    if d == "middlebury":
+        return datasets.Middlebury(args.root, split=args.split or "training")
+    if d == "eth3d":
+        return datasets.ETH3D(args.root, args.split or "training")
+    raise SystemExit(f"unknown dataset {d}")
+
+
+def own_pair(args, variables, config):
+    import numpy as np
+
+    from stereodiff_jax import inference, viz
+    from stereodiff_jax.data import io
+
+    left, right = io.read_stereo_pair(args.left, args.right)
+    pred = inference.predict(variables, left, right, config=config,
+                             num_steps=args.steps or int(config.diffusion.num_steps))
+    os.makedirs(args.out, exist_ok=True)
+    io.write_pfm(os.path.join(args.out, "disparity.pfm"), pred.refined)
+    io.write_pfm(os.path.join(args.out, "initial.pfm"), pred.initial)
+    io.write_kitti_disparity(os.path.join(args.out, "disparity.png"),
+                             np.maximum(pred.refined, 1 / 256))
+    io.write_image(os.path.join(args.out, "disparity_color.png"),
+                   viz.disparity_to_color(pred.refined, float(config.model.max_disp)))
+    print(f"wrote {args.out}/disparity.pfm, initial.pfm, disparity.png, disparity_color.png "
+          f"({left.shape[1]} x {left.shape[0]})")
+
+
+def kitti_submission(args, variables, config, source):
+    import numpy as np
+
+    from stereodiff_jax import inference
+    from stereodiff_jax.data import io
+
+    out = os.path.join(args.kitti_submission, "disp_0")
+    os.makedirs(out, exist_ok=True)
+    for i in range(len(source)):
+        s = source[i]
+        pred = inference.predict(variables, s["left"], s["right"], config=config,
+                                 num_steps=args.steps or int(config.diffusion.num_steps))
+        # dense prediction: never write 0 (the server would treat it as a hole)
+        io.write_kitti_disparity(os.path.join(out, f"{s['id']}_10.png"),
+                                 np.maximum(pred.refined, 1 / 256))
+    print(f"wrote {len(source)} files to {out}")
+
+
+def main(argv=None):
+    args = _parse(argv)
+    variables, config = load_model(args)
+    if args.left or args.right:
+        if not (args.left and args.right):
+            raise SystemExit("own-pair mode needs both --left and --right")
+        return own_pair(args, variables, config)
+    if not args.dataset:
+        raise SystemExit("give --dataset, or --left and --right")
+    from stereodiff_jax import evaluation
+
+    source = make_source(args, config)
+    if args.kitti_submission:
+        return kitti_submission(args, variables, config, source)
+    rt = [int(s) for s in args.runtime_steps.split(",") if s]
+    report = evaluation.evaluate_source(
+        variables, config, source, name=args.dataset, num_steps=args.steps,
+        max_pairs=args.max_pairs, out_dir=args.out, num_figures=args.num_figures,
+        with_sgbm=not args.no_sgbm, runtime_steps=rt)
+    os.makedirs(args.out, exist_ok=True)
+    full = {args.dataset: dict(evaluation.headline(report), details=report)}
+    with open(os.path.join(args.out, "report.json"), "w") as f:
+        json.dump(full, f, indent=2)
+    print(evaluation.format_tables(args.dataset, report))
+    print(f"report: {os.path.abspath(os.path.join(args.out, 'report.json'))}")
+    return full
+
+
+if __name__ == "__main__":
+    main()

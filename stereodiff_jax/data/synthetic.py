@@ -1,0 +1,136 @@
+"""Procedural stereo pairs in the spirit of FlyingThings3D, with exact left disparity.
+
+A scene is a slanted textured background plane plus a few textured foreground shapes
+(ellipses, rectangles, triangles) at larger, constant disparities. Both views are painted
+far-to-near from the same layers, each layer shifted by its own disparity in the right view
+(right(x - d) = left(x)), so occlusions are consistent and the left disparity map (the
+nearest layer at each pixel) is exact. Textures are smoothed random noise at several scales
+with random colour, so every region is matchable but not trivially so.
+
+Everything is a pure function of (seed, index): `SyntheticStereo(...)[i]` is the same
+array on every machine and every call.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import cv2
+import numpy as np
+
+
+def _texture(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
+    """Multi-scale coloured noise texture, float32 [h, w, 3] in [0, 255]."""
+    out = np.zeros((h, w, 3), np.float32)
+    for scale, weight in ((1, 0.35), (4, 0.35), (16, 0.3)):
+        sh, sw = max(2, h // scale), max(2, w // scale)
+        noise = rng.uniform(0, 1, (sh, sw, 3)).astype(np.float32)
+        out += weight * cv2.resize(noise, (w, h), interpolation=cv2.INTER_CUBIC)
+    tint = rng.uniform(0.4, 1.0, 3).astype(np.float32)
+    base = rng.uniform(0, 0.4, 3).astype(np.float32)
+    out = np.clip(base + tint * (out - out.min()) / max(out.max() - out.min(), 1e-6), 0, 1)
+    return out * 255.0
+
+
+def _shape_mask(rng: np.random.Generator, h: int, w: int) -> tuple[np.ndarray, tuple]:
+    """A random filled shape as a uint8 mask [h, w] in left-view coordinates."""
+    mask = np.zeros((h, w), np.uint8)
+    cx, cy = rng.uniform(0.1, 0.9) * w, rng.uniform(0.1, 0.9) * h
+    rx, ry = rng.uniform(0.06, 0.25) * w, rng.uniform(0.06, 0.3) * h
+    kind = rng.integers(0, 3)
+    if kind == 0:
+        cv2.ellipse(mask, (int(cx), int(cy)), (int(rx), int(ry)), float(rng.uniform(0, 180)),
+                    0, 360, 1, -1)
+    elif kind == 1:
+        box = cv2.boxPoints(((cx, cy), (2 * rx, 2 * ry), float(rng.uniform(0, 90))))
+        cv2.fillPoly(mask, [box.astype(np.int32)], 1)
+    else:
+        pts = np.stack([cx + rng.uniform(-rx, rx, 3) * 1.5, cy + rng.uniform(-ry, ry, 3) * 1.5], 1)
+        cv2.fillPoly(mask, [pts.astype(np.int32)], 1)
+    return mask.astype(bool), (cx, cy)
+
+
+def render_scene(seed: int, height: int, width: int, max_disp: float, num_objects: int = 4):
+    """Renders one scene.
+
+    Returns:
+      dict(left uint8 [H, W, 3], right uint8 [H, W, 3], disp float32 [H, W] (left view,
+      pixels), valid bool [H, W] (all True: the map is dense)).
+    """
+    rng = np.random.default_rng(seed)
+    H, W = height, width
+    margin = int(np.ceil(max_disp)) + 2
+    ys, xs = np.mgrid[0:H, 0:W].astype(np.float32)
+
+    # Background: slanted plane d = a + b x + c y, kept in [0.05 D, 0.45 D].
+    lo, hi = 0.05 * max_disp, 0.45 * max_disp
+    a = rng.uniform(lo, hi)
+    b = rng.uniform(-0.5, 0.5) * (hi - lo) / W
+    c = rng.uniform(-0.5, 0.5) * (hi - lo) / H
+    bg_disp = np.clip(a + b * (xs - W / 2) + c * (ys - H / 2), lo, hi).astype(np.float32)
+    tex = _texture(rng, H, W + margin)
+    left = cv2.remap(tex, xs, ys, cv2.INTER_LINEAR)
+    disp = bg_disp.copy()
+    # Right view of the plane: right(x_r) = tex(x_l) where x_l - d(x_l) = x_r. The fixed
+    # point x_l = x_r + d(x_l) converges fast because |dd/dx| = |b| << 1.
+    xl = xs + bg_disp
+    for _ in range(6):
+        d_at = np.clip(a + b * (xl - W / 2) + c * (ys - H / 2), lo, hi)
+        xl = xs + d_at
+    right = cv2.remap(tex, xl.astype(np.float32), ys, cv2.INTER_LINEAR,
+                      borderMode=cv2.BORDER_REFLECT)
+
+    # Foreground objects, far to near (increasing disparity), painted into both views.
+    ds = np.sort(rng.uniform(0.45 * max_disp, 0.95 * max_disp, num_objects))
+    for d in ds:
+        mask_l, _ = _shape_mask(rng, H, W)
+        otex = _texture(rng, H, W + margin)
+        # the object's texture is attached to the object: left pixel x shows otex(x),
+        # right pixel x_r = x - d shows the same texel
+        M = np.float32([[1, 0, -d], [0, 1, 0]])
+        mask_r = cv2.warpAffine(mask_l.astype(np.uint8), M, (W, H), flags=cv2.INTER_NEAREST) > 0
+        obj_l = otex[:, :W]
+        obj_r = cv2.remap(otex, xs + np.float32(d), ys, cv2.INTER_LINEAR,
+                          borderMode=cv2.BORDER_REFLECT)
+        left[mask_l] = obj_l[mask_l]
+        right[mask_r] = obj_r[mask_r]
+        disp[mask_l] = d
+    # mild, view-independent sensor noise
+    left = left + rng.normal(0, 2.0, left.shape).astype(np.float32)
+    right = right + rng.normal(0, 2.0, right.shape).astype(np.float32)
+    return {
+        "left": np.clip(np.round(left), 0, 255).astype(np.uint8),
+        "right": np.clip(np.round(right), 0, 255).astype(np.uint8),
+        "disp": disp.astype(np.float32),
+        "valid": np.ones((H, W), bool),
+    }
+
+
+@dataclasses.dataclass(frozen=True)
+class SyntheticStereo:
+    """A deterministic, indexable dataset of procedural pairs (a grain/any-sequence source).
+
+    Attributes:
+      size: number of pairs.
+      height, width: image size.
+      max_disp: the model's D; disparities stay below 0.95 D.
+      seed: dataset seed; pair i uses seed * 1_000_003 + i.
+    """
+
+    size: int = 1000
+    height: int = 128
+    width: int = 256
+    max_disp: float = 64.0
+    seed: int = 0
+    num_objects: int = 4
+
+    def __len__(self) -> int:
+        return self.size
+
+    def __getitem__(self, i: int) -> dict:
+        if not 0 <= int(i) < self.size:
+            raise IndexError(f"synthetic pair {i} outside [0, {self.size})")
+        s = render_scene(self.seed * 1_000_003 + int(i), self.height, self.width, self.max_disp,
+                         self.num_objects)
+        s["id"] = f"synthetic_{self.seed}_{int(i):06d}"
+        return s

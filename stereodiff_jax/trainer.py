@@ -1,0 +1,239 @@
+"""The training loop behind `train.py`: data, sharded jit step, checkpoints, logs, resume.
+
+One code path for 1 CPU, N (simulated) CPU devices, many GPUs and many hosts:
+- a `Mesh` over all devices with one axis "data"; the batch is sharded along it and the
+  train state replicated, and ONE jitted step with explicit in/out shardings runs everywhere
+  (BatchNorm sees global-batch statistics without extra code);
+- each process loads `global_batch / process_count` examples (its grain shard) and the
+  global batch is assembled with `jax.make_array_from_process_local_data`;
+- every process takes part in orbax saves and restores; only process 0 logs.
+
+Crash safety: checkpoints (state + config + data-iterator state) are written atomically by
+orbax; `--workdir` of an interrupted run resumes from its latest checkpoint and continues
+with the same batches, so the result equals an uninterrupted run. A non-finite loss stops
+the run before anything is saved.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from typing import Optional
+
+import jax
+import ml_collections
+import numpy as np
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from stereodiff_jax import training
+from stereodiff_jax.checkpoint import Checkpointer, check_compatible, restore_variables
+from stereodiff_jax.data import datasets, pipeline
+from stereodiff_jax.data.synthetic import SyntheticStereo
+
+
+class TrainingDiverged(RuntimeError):
+    """The loss became NaN or infinite."""
+
+
+def build_source(config: ml_collections.ConfigDict, which: str = "train"):
+    """The dataset named by `config.data.train` (or `.val`)."""
+    d = config.data
+    name = d.train if which == "train" else d.val
+    hw = tuple(int(v) for v in d.synthetic_hw)
+    if name == "synthetic":
+        size = int(d.synthetic_size) if which == "train" else max(int(d.val_size), 1)
+        seed = int(d.synthetic_seed) + (0 if which == "train" else 1)
+        return SyntheticStereo(size=size, height=hw[0], width=hw[1],
+                               max_disp=float(config.model.max_disp), seed=seed)
+    if name == "sceneflow":
+        return datasets.SceneFlow(d.sceneflow_root, "train" if which == "train" else "test",
+                                  passes=tuple(d.sceneflow_passes),
+                                  list_file=d.sceneflow_list or None)
+    split = "train" if which == "train" else "val"
+    if name == "kitti2015":
+        return datasets.Kitti2015(d.kitti2015_root, split)
+    if name == "kitti2012":
+        return datasets.Kitti2012(d.kitti2012_root, split)
+    if name == "kitti_mix":
+        return ConcatSource([datasets.Kitti2012(d.kitti2012_root, split),
+                             datasets.Kitti2015(d.kitti2015_root, split)])
+    if name == "tfds":
+        from stereodiff_jax.data.tfds_pack import PackedSource
+
+        return PackedSource(d.tfds_name, d.tfds_dir, "train" if which == "train" else "validation")
+    raise ValueError(f"config.data.{which} = {name!r} is not a known source")
+
+
+class ConcatSource:
+    """Several random-access sources one after another."""
+
+    def __init__(self, sources):
+        self.sources = list(sources)
+        self.offsets = np.cumsum([0] + [len(s) for s in self.sources])
+
+    def __len__(self):
+        return int(self.offsets[-1])
+
+    def __getitem__(self, i):
+        k = int(np.searchsorted(self.offsets, i, side="right") - 1)
+        return self.sources[k][int(i - self.offsets[k])]
+
+
+@dataclasses.dataclass
+class RunResult:
+    state: training.TrainState
+    step: int
+    last_metrics: dict
+
+
+def make_mesh() -> Mesh:
+    return Mesh(np.array(jax.devices()), ("data",))
+
+
+def _to_global(batch: dict, sharding: NamedSharding) -> dict:
+    return {k: jax.make_array_from_process_local_data(sharding, np.asarray(batch[k]))
+            for k in pipeline.TRAIN_KEYS}
+
+
+def _log(path: str, record: dict) -> None:
+    with open(path, "a") as f:
+        f.write(json.dumps(record) + "\n")
+
+
+def validate(state, config, source, max_pairs: int) -> dict:
+    """EPE of the initial and refined maps on the first `max_pairs` pairs (predict path)."""
+    from stereodiff_jax import inference, metrics
+
+    variables = {"params": state.params, "batch_stats": state.batch_stats}
+    acc_i, acc_r = metrics.ErrorAccumulator(), metrics.ErrorAccumulator()
+    for i in range(min(max_pairs, len(source))):
+        s = source[i]
+        pred = inference.predict(variables, s["left"], s["right"], config=config,
+                                 num_steps=int(config.diffusion.num_steps))
+        valid = s["valid"] & (s["disp"] > 0) & (s["disp"] < config.model.max_disp)
+        acc_i.update(pred.initial, s["disp"], {"all": valid})
+        acc_r.update(pred.refined, s["disp"], {"all": valid})
+    pi, pr = acc_i.pooled()["all"], acc_r.pooled()["all"]
+    return {"val_epe_init": pi["epe"], "val_epe_refined": pr["epe"],
+            "val_bad3_init": pi["bad_3px"], "val_bad3_refined": pr["bad_3px"]}
+
+
+def train(config: ml_collections.ConfigDict, workdir: str, *, progress: bool = True,
+          crash_after_step: Optional[int] = None) -> RunResult:
+    """Trains (or resumes) a run in `workdir`; returns the final state.
+
+    crash_after_step: testing hook; the process exits abruptly (os._exit) right after that
+    step's checkpoint save was started, the way a killed job would.
+    """
+    t_cfg = config.train
+    os.makedirs(workdir, exist_ok=True)
+    is_main = jax.process_index() == 0
+    mesh = make_mesh()
+    n_dev = mesh.devices.size
+    global_batch = int(t_cfg.batch_size)
+    if global_batch % n_dev:
+        raise ValueError(f"train.batch_size={global_batch} must be divisible by the {n_dev} "
+                         f"devices of the mesh")
+    if global_batch % jax.process_count():
+        raise ValueError(f"train.batch_size={global_batch} must be divisible by the "
+                         f"{jax.process_count()} processes")
+    local_batch = global_batch // jax.process_count()
+    repl = NamedSharding(mesh, P())
+    data_sh = NamedSharding(mesh, P("data"))
+
+    settings = training.StepSettings.from_config(config)
+    key = jax.random.PRNGKey(int(config.seed))
+    init_key, step_key = jax.random.split(key)
+    ckpt = Checkpointer(os.path.join(workdir, "checkpoints"),
+                        max_to_keep=int(t_cfg.keep_checkpoints))
+    with open(os.path.join(workdir, "config.json"), "w") as f:
+        json.dump(config.to_dict(), f, indent=2, default=list)
+
+    abstract = jax.eval_shape(lambda k: training.create_train_state(config, k), init_key)
+    abstract = jax.tree_util.tree_map(
+        lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=repl), abstract)
+    data_state = None
+    start = ckpt.latest_step()
+    if start is not None:
+        state, data_state, start = ckpt.restore(abstract, config)
+        if is_main:
+            print(f"resuming from {ckpt.directory}/{start}", flush=True)
+    else:
+        start = 0
+        state = jax.device_put(training.create_train_state(config, init_key), repl)
+        if t_cfg.init_from:
+            variables, saved = restore_variables(t_cfg.init_from)
+            check_compatible(saved.to_dict(), config.to_dict(), t_cfg.init_from)
+            state = state.replace(params=jax.device_put(variables["params"], repl),
+                                  batch_stats=jax.device_put(variables["batch_stats"], repl))
+            if is_main:
+                print(f"initialised from {t_cfg.init_from}", flush=True)
+
+    source = build_source(config, "train")
+    loader = pipeline.make_train_loader(source, batch_size=local_batch, crop=t_cfg.crop_size,
+                                        seed=int(config.seed),
+                                        worker_count=int(config.data.worker_count))
+    it = iter(loader)
+    if data_state is not None:
+        it.set_state(data_state)
+    val_source = build_source(config, "val") if int(config.data.val_size) > 0 else None
+
+    step_fn = jax.jit(
+        lambda s, b, k: training.train_step(s, b, k, settings=settings),
+        in_shardings=(repl, data_sh, repl), out_shardings=(repl, repl), donate_argnums=(0,))
+
+    num_steps = int(t_cfg.num_steps)
+    log_path = os.path.join(workdir, "metrics.jsonl")
+    bar = None
+    if progress and is_main:
+        from tqdm import tqdm
+
+        bar = tqdm(total=num_steps, initial=start, desc="train", dynamic_ncols=True)
+    metrics = {}
+    t_last, n_last = time.perf_counter(), start
+    step = start
+    try:
+        while step < num_steps:
+            batch = _to_global(next(it), data_sh)
+            state, metrics = step_fn(state, batch, step_key)
+            step += 1
+            if bar is not None:
+                bar.update(1)
+            do_log = step % int(t_cfg.log_every_steps) == 0 or step == num_steps
+            do_ckpt = step % int(t_cfg.checkpoint_every_steps) == 0 or step == num_steps
+            if do_log or do_ckpt:
+                host = {k: float(v) for k, v in jax.device_get(metrics).items()}
+                if not (np.isfinite(host["loss"]) and np.isfinite(host["grad_norm"])):
+                    raise TrainingDiverged(
+                        f"non-finite loss {host['loss']} (grad norm {host['grad_norm']}) at "
+                        f"step {step}; nothing was saved after the last checkpoint "
+                        f"({ckpt.latest_step()}). Lower the learning rate or check the data.")
+                now = time.perf_counter()
+                host["step"] = step
+                host["pairs_per_s"] = (step - n_last) * global_batch / max(now - t_last, 1e-9)
+                t_last, n_last = now, step
+                if do_log and is_main:
+                    _log(log_path, host)
+                    if bar is not None:
+                        bar.set_postfix(loss=f"{host['loss']:.3g}", epe=f"{host['epe_init']:.2f}")
+                metrics = host
+            if do_ckpt:
+                ckpt.save(step, state, config, it.get_state())
+                if crash_after_step is not None and step >= crash_after_step:
+                    os._exit(17)
+            if (val_source is not None and int(t_cfg.eval_every_steps) > 0
+                    and step % int(t_cfg.eval_every_steps) == 0):
+                rec = validate(state, config, val_source, int(config.data.val_size))
+                rec["step"] = step
+                if is_main:
+                    _log(log_path, rec)
+    finally:
+        ckpt.wait()
+        ckpt.close()
+        if bar is not None:
+            bar.close()
+    return RunResult(state=state, step=step, last_metrics=metrics)
+
