@@ -58,10 +58,10 @@ def main(argv=None) -> dict:
     reports = {
         "synthetic_heldout": evaluation.evaluate_source(
             variables, config, held_out, name="synthetic", num_steps=args.steps, out_dir=figs,
-            num_figures=2),
+            num_figures=2, runtime_steps=(1, 2, 4, 8, 12)),
         "middlebury_motorcycle": evaluation.evaluate_source(
             variables, config, BundledMiddlebury(), name="middlebury_motorcycle",
-            num_steps=args.steps, out_dir=figs, num_figures=1, runtime_steps=(1, 2, 4, 8, 12)),
+            num_steps=args.steps, out_dir=figs, num_figures=1),
     }
     eval_s = time.perf_counter() - t1
     full = {name: dict(evaluation.headline(r), details=r) for name, r in reports.items()}

@@ -81,6 +81,9 @@ class ConcatSource:
         k = int(np.searchsorted(self.offsets, i, side="right") - 1)
         return self.sources[k][int(i - self.offsets[k])]
 
+    def __repr__(self):
+        return f"ConcatSource({self.sources!r})"
+
 
 @dataclasses.dataclass
 class RunResult:

@@ -58,6 +58,17 @@ def test_fast_and_lax_gradients_agree(fn):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
 
 
+@pytest.mark.parametrize("impl", L.IMPLS)
+def test_single_output_channel_head_form(impl):
+    k1 = K[..., :1]
+    ref = _numpy_conv3d(np.asarray(X, np.float64), np.asarray(k1, np.float64), 1)
+    np.testing.assert_allclose(L.conv3d_s1(X, k1, impl), ref, atol=2e-4)
+    g = jax.grad(lambda x, k: jnp.sum(jnp.sin(L.conv3d_s1(x, k, impl))), argnums=(0, 1))(X, k1)
+    g_ref = jax.grad(lambda x, k: jnp.sum(jnp.sin(L.conv3d_s1(x, k, "lax"))), argnums=(0, 1))(X, k1)
+    for a, b in zip(g, g_ref):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
+
+
 def test_stride2_needs_even_sizes_and_impl_is_checked():
     with pytest.raises(ValueError, match="multiple of 64"):
         L.conv3d_s2(jnp.zeros((1, 3, 4, 4, 1)), jnp.zeros((3, 3, 3, 1, 1)))

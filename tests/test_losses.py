@@ -39,3 +39,19 @@ def test_paper_learning_rate_schedule():
     assert float(lr(16 * spe)) == pytest.approx(2.5e-4)
     assert float(lr(18 * spe)) == pytest.approx(1.25e-4)
     assert isinstance(training.make_optimizer(c), optax.GradientTransformation)
+
+
+def test_stage_configs_follow_the_paper_recipe():
+    from configs import kitti2012, kitti2015, kitti_mix, sceneflow
+
+    sf = sceneflow.get_config()
+    assert sf.train.num_steps == 20 * sf.train.steps_per_epoch
+    assert tuple(sf.train.lr_boundaries_epochs) == (14, 16, 18) and sf.train.lr_decay == 0.5
+    for mod, epochs in ((kitti_mix, 300), (kitti2015, 500), (kitti2012, 500)):
+        c = mod.get_config()
+        assert c.train.num_steps == epochs * c.train.steps_per_epoch
+        lr = training.learning_rate_schedule(c)
+        b = 200 * c.train.steps_per_epoch
+        assert float(lr(b - 1)) == pytest.approx(1e-3) and float(lr(b)) == pytest.approx(1e-4)
+        assert c.train.batch_size == 6 and tuple(c.train.crop_size) == (256, 512)
+        assert c.model.max_disp == 192

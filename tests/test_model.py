@@ -124,3 +124,36 @@ def test_predict_after_fitting_refines_toward_ground_truth(config, fit, batch):
     assert pred.refined.shape == (H, W)
     epe_init = np.abs(pred.initial - d).mean()
     assert epe_init < 6.0  # the stereo part learned the pair (it starts near 20 px)
+
+
+@pytest.mark.parametrize("overrides", [{"refine_stride": 2}, {"remat": True},
+                                       {"residual_y0": False, "stop_grad_dini": True}])
+def test_option_variants_trace_with_consistent_shapes(config, batch, overrides):
+    c = config.copy_and_resolve_references()
+    for k, v in overrides.items():
+        c.model[k] = v
+    settings = training.StepSettings.from_config(c)
+    state = jax.eval_shape(lambda k: training.create_train_state(c, k), jax.random.PRNGKey(0))
+    loss, (metrics, _) = jax.eval_shape(
+        lambda s, b: training.compute_loss(s.params, s.batch_stats, b, jax.random.PRNGKey(0),
+                                           settings), state, batch)
+    assert loss.shape == () and metrics["epe_init"].shape == ()
+    ss = inference.SamplerSettings.from_config(c, 2)
+    x = jnp.zeros((1, H, W, 3))
+    refined, initial, conf = jax.eval_shape(
+        lambda v: inference.predict_padded(v, x, x, jax.random.PRNGKey(0), settings=ss),
+        {"params": state.params, "batch_stats": state.batch_stats})
+    assert refined.shape == initial.shape == conf.shape == (1, H, W)
+
+
+def test_lax_and_fast_conv_forms_give_the_same_network(config):
+    variables = inference.init_variables(config, jax.random.PRNGKey(4))
+    x = jax.random.uniform(jax.random.PRNGKey(5), (1, H, W, 3), minval=-1, maxval=1)
+    outs = {}
+    for impl in ("fast", "lax"):
+        c = config.copy_and_resolve_references()
+        c.model.conv3d_impl = impl
+        m = StereoDiffuer(model_config(c))
+        outs[impl] = jax.jit(lambda v, x, m=m: m.apply(v, x, jnp.roll(x, -4, axis=2)).disp_init)(
+            variables, x)
+    np.testing.assert_allclose(outs["fast"], outs["lax"], atol=2e-3)

@@ -78,6 +78,12 @@ class StereoDataset:
     def __getitem__(self, i: int) -> dict:
         return self.load(i)
 
+    def __repr__(self) -> str:
+        # Stable across processes: grain stores it with the iterator state and compares it
+        # on restore (an address-based repr would refuse every resume).
+        first = self.samples[0].left if self.samples else ""
+        return f"{type(self).__name__}(n={len(self.samples)}, first={first!r})"
+
     def load(self, i: int) -> dict:
         s = self.samples[i]
         left, right = io.read_stereo_pair(s.left, s.right)

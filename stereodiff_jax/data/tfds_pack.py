@@ -91,6 +91,10 @@ class PackedSource:
             raise FileNotFoundError(f"packed dataset: expected the folder {path}, which does "
                                     f"not exist (build it with tfds_pack.pack)")
         self._src = tfds.data_source(name, data_dir=data_dir, split=split)
+        self._repr = f"PackedSource({name!r}, {os.path.abspath(data_dir)!r}, {split!r})"
+
+    def __repr__(self) -> str:
+        return self._repr
 
     def __len__(self) -> int:
         return len(self._src)

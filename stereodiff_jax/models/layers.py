@@ -10,7 +10,8 @@ XLA:CPU runs its own 3-D convolution at ~36 GFLOP/s but sends 2-D convolutions t
 the input gradient of a stride-2 conv is again lhs-dilated. So with `impl="fast"`:
 
   3x3x3, stride 1   "dcat": pad D, stack the three depth taps on channels, fold D into the
-                    batch and run ONE 3x3 2-D conv (3C -> C_out).
+                    batch and run ONE 3x3 2-D conv (3C -> C_out). With C_out <= 4 (the
+                    cost heads) instead one matmul to all 27 taps and 27 shifted sums.
   3x3x3, stride 2   the strided lax conv forward (fast), with a custom VJP that takes the
                     gradients of the equivalent space-to-depth form: a 2x2x2 stride-1 conv
                     over 8C channels, itself run as a depth-stacked 2-D conv.
@@ -67,6 +68,27 @@ def _conv3d_depth_stacked(x: jax.Array, k: jax.Array, hw_padding) -> jax.Array:
     return y.reshape(B, Do, y.shape[1], y.shape[2], O)
 
 
+# Below this many output channels a conv is computed as one matmul to all k^3 taps followed
+# by shifted sums: a 2-D conv with 1 output channel runs at 1-3.5 GFLOP/s on XLA:CPU.
+SMALL_COUT = 4
+
+
+def _conv3d_s1_taps_matmul(x, k):
+    """SAME stride-1 conv as x @ K[C, taps * O] then a sum of shifted tap slices."""
+    B, D, H, W, C = x.shape
+    kd, kh, kw, _, O = k.shape
+    z = jnp.einsum("bdhwc,ctuvo->bdhwtuvo", x, jnp.transpose(k, (3, 0, 1, 2, 4)),
+                   precision=lax.Precision.HIGHEST)
+    pd, ph, pw = kd // 2, kh // 2, kw // 2
+    zp = jnp.pad(z, ((0, 0), (pd, pd), (ph, ph), (pw, pw)) + ((0, 0),) * 4)
+    out = jnp.zeros((B, D, H, W, O), x.dtype)
+    for a in range(kd):
+        for b in range(kh):
+            for c in range(kw):
+                out = out + zp[:, a : a + D, b : b + H, c : c + W, a, b, c]
+    return out
+
+
 def conv3d_s1(x: jax.Array, k: jax.Array, impl: str = "fast") -> jax.Array:
     """3x3x3 (or any odd cube) stride-1 conv with SAME zero padding. x [B,D,H,W,C]."""
     _check_impl(impl)
@@ -74,6 +96,8 @@ def conv3d_s1(x: jax.Array, k: jax.Array, impl: str = "fast") -> jax.Array:
     if impl == "lax":
         return lax.conv_general_dilated(x, k, (1, 1, 1), [(p, p)] * 3, dimension_numbers=_DN3,
                                         precision=lax.Precision.HIGHEST)
+    if k.shape[-1] <= SMALL_COUT:
+        return _conv3d_s1_taps_matmul(x, k)
     xp = jnp.pad(x, ((0, 0), (p, p), (0, 0), (0, 0), (0, 0)))
     return _conv3d_depth_stacked(xp, k, ((p, p), (p, p)))
 

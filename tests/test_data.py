@@ -1,0 +1,222 @@
+"""Loaders on tiny trees in the real layouts, the synthetic set, the grain pipeline, tfds."""
+
+import os
+import warnings
+
+import cv2
+import numpy as np
+import pytest
+
+from stereodiff_jax.data import datasets, io, pipeline, tfds_pack
+from stereodiff_jax.data.synthetic import SyntheticStereo, render_scene
+
+RNG = np.random.default_rng(0)
+IMG_H, IMG_W = 6, 10
+
+
+def _img(path, grey=False):
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    a = RNG.integers(0, 256, (IMG_H, IMG_W) if grey else (IMG_H, IMG_W, 3)).astype(np.uint8)
+    cv2.imwrite(str(path), a)
+
+
+def _kitti_disp(path, value):
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    d = np.full((IMG_H, IMG_W), value, np.float32)
+    d[0, 0] = 0  # one invalid pixel
+    io.write_kitti_disparity(path, d)
+
+
+def _pfm(path, value):
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    d = np.full((IMG_H, IMG_W), value, np.float32)
+    d[0, 0] = np.inf
+    io.write_pfm(path, d)
+
+
+@pytest.fixture(scope="module")
+def kitti15(tmp_path_factory):
+    root = tmp_path_factory.mktemp("kitti2015")
+    for i in range(200):
+        n = f"{i:06d}_10.png"
+        _img(root / "training" / "image_2" / n)
+        _img(root / "training" / "image_3" / n)
+        _kitti_disp(root / "training" / "disp_occ_0" / n, 10.0 + i / 256)
+        _kitti_disp(root / "training" / "disp_noc_0" / n, 10.0 + i / 256)
+        obj = np.zeros((IMG_H, IMG_W), np.uint8)
+        obj[:, 5:] = 1
+        os.makedirs(root / "training" / "obj_map", exist_ok=True)
+        cv2.imwrite(str(root / "training" / "obj_map" / n), obj)
+    return root
+
+
+def test_kitti2015_splits_and_sample(kitti15):
+    train = datasets.Kitti2015(str(kitti15), "train")
+    val = datasets.Kitti2015(str(kitti15), "val")
+    assert len(train) == 160 and len(val) == 40
+    ids = {s.id for s in train.samples} | {s.id for s in val.samples}
+    assert len(ids) == 200  # a partition of the 200 training pairs
+    assert val.samples[1].id == "000005"  # every 5th id, as splits/kitti2015_val.txt says
+    s = val[1]
+    assert s["left"].shape == (IMG_H, IMG_W, 3) and s["left"].dtype == np.uint8
+    assert not s["valid"][0, 0] and s["valid"][1, 1]
+    assert s["disp"][1, 1] == pytest.approx(10.0 + 5 / 256)
+    assert s["obj_map"][:, 5:].all() and not s["obj_map"][:, :5].any()
+    assert s["noc"].sum() == s["valid"].sum()
+    assert repr(val) == repr(datasets.Kitti2015(str(kitti15), "val"))  # grain compares it
+
+
+def test_kitti_missing_folders_name_the_path(tmp_path):
+    with pytest.raises(FileNotFoundError, match=r"training"):
+        datasets.Kitti2015(str(tmp_path), "train")
+    (tmp_path / "training" / "image_2").mkdir(parents=True)
+    with pytest.raises(FileNotFoundError, match=r"image_3"):
+        datasets.Kitti2015(str(tmp_path), "train")
+    with pytest.raises(FileNotFoundError, match=r"colored_0"):
+        datasets.Kitti2012(str(tmp_path), "val")
+
+
+def test_kitti2012_val_split_ids():
+    ids = datasets.Kitti2012.val_ids()
+    assert ids == list(range(160, 194)) and len(ids) == 34
+
+
+def test_sceneflow_tree_and_list_file(tmp_path):
+    r = tmp_path
+    ft = ("FlyingThings3D", "frames_finalpass", "TRAIN/A/0000", "0006")
+    mk = ("Monkaa", "frames_finalpass", "a_rain_of_stones_x2", "0000")
+    dr = ("Driving", "frames_finalpass", "15mm_focallength/scene_forwards/fast", "0001")
+    te = ("FlyingThings3D", "frames_finalpass", "TEST/B/0001", "0010")
+    for sub, p, mid, frame in (ft, mk, dr, te):
+        for view in ("left", "right"):
+            _img(r / sub / p / mid / view / f"{frame}.png")
+        _pfm(r / sub / "disparity" / mid / "left" / f"{frame}.pfm", 33.0)
+    train = datasets.SceneFlow(str(r), "train")
+    test = datasets.SceneFlow(str(r), "test")
+    assert len(train) == 3 and len(test) == 1
+    s = train[0]
+    assert s["disp"][1, 1] == 33.0 and not s["valid"][0, 0] and s["disp"][0, 0] == 0
+    lst = r / "list.txt"
+    lst.write_text("FlyingThings3D/frames_finalpass/TEST/B/0001/left/0010.png "
+                   "FlyingThings3D/frames_finalpass/TEST/B/0001/right/0010.png "
+                   "FlyingThings3D/disparity/TEST/B/0001/left/0010.pfm\n")
+    via_list = datasets.SceneFlow(str(r), "test", list_file=str(lst))
+    np.testing.assert_array_equal(via_list[0]["left"], test[0]["left"])
+    with pytest.raises(FileNotFoundError, match="Monkaa"):
+        os.rename(r / "Monkaa", r / "Monkaa_moved")
+        datasets.SceneFlow(str(r), "train")
+
+
+def test_middlebury_eval3_and_eth3d(tmp_path):
+    sc = tmp_path / "MiddEval3" / "trainingH" / "Teddy"
+    _img(sc / "im0.png")
+    _img(sc / "im1.png")
+    _pfm(sc / "disp0GT.pfm", 20.0)
+    mask = np.full((IMG_H, IMG_W), 255, np.uint8)
+    mask[:, :3] = 128  # occluded
+    cv2.imwrite(str(sc / "mask0nocc.png"), mask)
+    (sc / "calib.txt").write_text("ndisp=64\nbaseline=100.0\ndoffs=0\n")
+    mb = datasets.Middlebury(str(tmp_path / "MiddEval3"), resolution="H")
+    s = mb[0]
+    assert s["ndisp"] == 64 and s["id"] == "Teddy"
+    assert not s["noc"][:, :3].any() and s["noc"][1:, 3:].all()
+    e = tmp_path / "eth3d"
+    _img(e / "two_view_training" / "delivery_area_1l" / "im0.png", grey=True)
+    _img(e / "two_view_training" / "delivery_area_1l" / "im1.png", grey=True)
+    _pfm(e / "two_view_training_gt" / "delivery_area_1l" / "disp0GT.pfm", 5.0)
+    cv2.imwrite(str(e / "two_view_training_gt" / "delivery_area_1l" / "mask0nocc.png"), mask)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # ETH3D's grey images are expanded silently
+        s = datasets.ETH3D(str(e))[0]
+    assert s["left"].shape == (IMG_H, IMG_W, 3)
+    with pytest.raises(FileNotFoundError, match="two_view_test"):
+        datasets.ETH3D(str(e), "test")
+
+
+def test_bundled_middlebury():
+    s = datasets.BundledMiddlebury()[0]
+    assert s["left"].shape == (500, 741, 3) and s["disp"].shape == (500, 741)
+    assert 0.9 < s["valid"].mean() < 1.0 and np.all(s["disp"][~s["valid"]] == 0)
+
+
+def test_synthetic_is_deterministic_and_geometrically_exact():
+    ds = SyntheticStereo(size=3, height=64, width=128, max_disp=64.0, seed=5)
+    a, b = ds[1], SyntheticStereo(size=3, height=64, width=128, max_disp=64.0, seed=5)[1]
+    for k in ("left", "right", "disp"):
+        np.testing.assert_array_equal(a[k], b[k])
+    assert not np.array_equal(ds[0]["left"], ds[1]["left"])
+    s = render_scene(7, 64, 128, 64.0)
+    l, r, d = s["left"].astype(np.float32), s["right"].astype(np.float32), s["disp"]
+    assert 0 < d.min() and d.max() < 64 * 0.95
+    ys, xs = np.mgrid[0:64, 0:128].astype(np.float32)
+    errs = []
+    for off in (-1.0, 0.0, 1.0):  # warping the right view by the GT disparity fits best
+        w = cv2.remap(r, xs - d - off, ys, cv2.INTER_LINEAR)
+        m = (xs - d - off) > 1
+        errs.append(np.median(np.abs(l - w).mean(-1)[m]))
+    assert errs[1] < 0.6 * min(errs[0], errs[2]), errs
+    with pytest.raises(IndexError):
+        ds[3]
+
+
+class _PositionSource:
+    """Disparity encodes the pixel position, so a crop's location can be read back."""
+
+    def __len__(self):
+        return 5
+
+    def __repr__(self):
+        return "PositionSource()"
+
+    def __getitem__(self, i):
+        H, W = 20, 30
+        pos = (np.arange(H)[:, None] * 100 + np.arange(W)[None, :]).astype(np.float32)
+        img = np.stack([pos % 256] * 3, -1).astype(np.uint8)
+        return {"left": img, "right": img, "disp": pos + 10000 * i, "valid": np.ones((H, W), bool),
+                "id": str(i)}
+
+
+def test_pipeline_crops_consistently_and_resumes():
+    loader = pipeline.make_train_loader(_PositionSource(), batch_size=2, crop=(8, 16), seed=3)
+    it = iter(loader)
+    first = [next(it) for _ in range(3)]
+    for b in first:
+        assert b["left"].shape == (2, 8, 16, 3) and b["left"].dtype == np.uint8
+        assert b["disp"].shape == (2, 8, 16) and b["valid"].dtype == bool
+        # the crop is a contiguous window (positions increase by 1 per column, 100 per row)
+        d = b["disp"] % 10000
+        np.testing.assert_array_equal(np.diff(d, axis=2), 1)
+        np.testing.assert_array_equal(np.diff(d, axis=1), 100)
+        np.testing.assert_array_equal(b["left"][..., 0], (d % 256).astype(np.uint8))
+    state = it.get_state()
+    expect = [next(it) for _ in range(2)]
+    it2 = iter(pipeline.make_train_loader(_PositionSource(), batch_size=2, crop=(8, 16), seed=3))
+    it2.set_state(state)
+    for e in expect:
+        got = next(it2)
+        np.testing.assert_array_equal(got["disp"], e["disp"])
+    it3 = iter(pipeline.make_train_loader(_PositionSource(), batch_size=2, crop=(8, 16), seed=3))
+    np.testing.assert_array_equal(next(it3)["disp"], first[0]["disp"])  # same seed, same data
+
+
+def test_crop_pads_small_images_as_invalid():
+    s = {"left": np.ones((4, 5, 3), np.uint8), "right": np.ones((4, 5, 3), np.uint8),
+         "disp": np.ones((4, 5), np.float32), "valid": np.ones((4, 5), bool)}
+    c = pipeline.random_crop(s, (6, 8), np.random.default_rng(0))
+    assert c["left"].shape == (6, 8, 3) and c["valid"].sum() == 20
+
+
+def test_tfds_pack_round_trip(tmp_path):
+    src = SyntheticStereo(size=3, height=64, width=128, max_disp=64.0, seed=2)
+    tfds_pack.pack({"train": src, "validation": SyntheticStereo(2, 64, 128, 64.0, seed=9)},
+                   name="synth_test", data_dir=str(tmp_path))
+    packed = tfds_pack.PackedSource("synth_test", str(tmp_path), "train")
+    assert len(packed) == 3
+    for i in range(3):
+        a, b = packed[i], src[i]
+        assert a["id"] == b["id"]
+        for k in ("left", "right", "disp", "valid"):
+            np.testing.assert_array_equal(a[k], b[k])
+    assert repr(packed) == repr(tfds_pack.PackedSource("synth_test", str(tmp_path), "train"))
+    with pytest.raises(FileNotFoundError, match="nothing_here"):
+        tfds_pack.PackedSource("nothing_here", str(tmp_path), "train")

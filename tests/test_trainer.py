@@ -1,0 +1,115 @@
+"""Training runs: resume after a kill, refusing other configs, NaN stop, 1 vs 2 devices."""
+
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from stereodiff_jax import training
+from stereodiff_jax.checkpoint import Checkpointer, ConfigMismatchError, restore_variables
+from stereodiff_jax.config_utils import load_config
+from stereodiff_jax.trainer import TrainingDiverged, train
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+COMMON = ["--config.train.num_steps=6", "--config.train.checkpoint_every_steps=2",
+          "--config.train.log_every_steps=2", "--config.data.val_size=0"]
+
+
+def _train_cli(workdir, *extra):
+    env = dict(os.environ, JAX_DISABLE_MOST_OPTIMIZATIONS="1", TF_CPP_MIN_LOG_LEVEL="3")
+    return subprocess.run(
+        [sys.executable, os.path.join(REPO, "train.py"), f"--config={REPO}/configs/smoke.py",
+         f"--workdir={workdir}", *COMMON, *extra],
+        cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    base = tmp_path_factory.mktemp("runs")
+    full = _train_cli(base / "full")
+    assert full.returncode == 0, full.stderr[-3000:]
+    crashed = _train_cli(base / "killed", "--crash_after_step=4")
+    assert crashed.returncode == 17, crashed.stderr[-3000:]  # died abruptly after step 4
+    steps_at_kill = Checkpointer(str(base / "killed" / "checkpoints"), async_save=False).all_steps()
+    resumed = _train_cli(base / "killed")
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    return base, steps_at_kill, resumed.stdout + resumed.stderr
+
+
+def test_killed_run_resumes_to_the_same_parameters(runs):
+    base, steps_at_kill, log = runs
+    assert steps_at_kill and max(steps_at_kill) < 6  # the kill really was in the middle
+    assert "resuming from" in log
+    va, ca = restore_variables(str(base / "full"))
+    vb, cb = restore_variables(str(base / "killed"))
+    assert ca.to_dict() == cb.to_dict()
+    la, lb = jax.tree_util.tree_leaves(va), jax.tree_util.tree_leaves(vb)
+    assert len(la) == len(lb)
+    for a, b in zip(la, lb):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-7)
+    lines = (base / "full" / "metrics.jsonl").read_text().splitlines()
+    assert len(lines) == 3 and '"loss"' in lines[0] and '"pairs_per_s"' in lines[0]
+
+
+def test_checkpoint_from_another_config_is_refused(runs):
+    base, _, _ = runs
+    config = load_config(os.path.join(REPO, "configs", "smoke.py"))
+    config.model.gamma_channels = 4
+    config.train.num_steps = 8
+    config.train.batch_size = 2  # two simulated devices in this process
+    with pytest.raises(ConfigMismatchError, match=r"model\.gamma_channels: checkpoint 8 != config 4"):
+        train(config, str(base / "full"), progress=False)
+
+
+def test_non_finite_loss_stops_without_saving(tmp_path):
+    config = load_config(os.path.join(REPO, "configs", "smoke.py"))
+    config.train.learning_rate = 1e18  # diverges after the first update
+    config.train.batch_size = 2  # two simulated devices in this process
+    config.train.num_steps = 6
+    config.train.log_every_steps = 1
+    config.train.checkpoint_every_steps = 1
+    config.data.val_size = 0
+    with pytest.raises(TrainingDiverged, match="non-finite loss"):
+        train(config, str(tmp_path), progress=False)
+    ck = Checkpointer(str(tmp_path / "checkpoints"), async_save=False)
+    steps = ck.all_steps()
+    assert steps and max(steps) < 6
+    variables, _ = restore_variables(str(tmp_path))
+    assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree_util.tree_leaves(variables))
+
+
+def test_one_and_two_devices_give_the_same_loss_and_gradients():
+    assert len(jax.devices()) == 2  # conftest sets two simulated CPU devices
+    config = load_config(os.path.join(REPO, "configs", "smoke.py"))
+    config.train.batch_size = 2
+    settings = training.StepSettings.from_config(config)
+    state = training.create_train_state(config, jax.random.PRNGKey(0))
+    rng = np.random.default_rng(0)
+    batch = {"left": rng.integers(0, 256, (2, 64, 128, 3), dtype=np.uint8),
+             "right": rng.integers(0, 256, (2, 64, 128, 3), dtype=np.uint8),
+             "disp": rng.uniform(1, 40, (2, 64, 128)).astype(np.float32),
+             "valid": np.ones((2, 64, 128), bool)}
+
+    def loss_and_grad(params, stats, batch):
+        return jax.value_and_grad(training.compute_loss, has_aux=True)(
+            params, stats, batch, jax.random.PRNGKey(1), settings)
+
+    (l1, (m1, s1)), g1 = jax.jit(loss_and_grad)(state.params, state.batch_stats, batch)
+    mesh = Mesh(np.array(jax.devices()), ("data",))
+    repl, data = NamedSharding(mesh, P()), NamedSharding(mesh, P("data"))
+    sharded = {k: jax.device_put(v, data) for k, v in batch.items()}
+    (l2, (m2, s2)), g2 = jax.jit(loss_and_grad, in_shardings=(repl, repl, data),
+                                 out_shardings=repl)(
+        jax.device_put(state.params, repl), jax.device_put(state.batch_stats, repl), sharded)
+    assert float(l1) == pytest.approx(float(l2), rel=1e-5)
+    for a, b in zip(jax.tree_util.tree_leaves(g1), jax.tree_util.tree_leaves(g2)):
+        scale = float(jnp.max(jnp.abs(a))) + 1e-6
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-4 * scale, rtol=1e-4)
+    for a, b in zip(jax.tree_util.tree_leaves(s1), jax.tree_util.tree_leaves(s2)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
