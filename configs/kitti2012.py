@@ -7,13 +7,8 @@ Paper (Table 4, test server): 2-px 1.78 / 2.31 %, 3-px 1.12 / 1.49 % (Noc / All)
 0.4 / 0.5 px.
 """
 
-from configs import kitti2015
+from configs.kitti_mix import kitti_stage
 
 
 def get_config():
-    c = kitti2015.get_config()
-    c.name = "kitti2012"
-    c.data.train = "kitti2012"
-    c.data.val = "kitti2012"
-    c.data.val_size = 34
-    return c
+    return kitti_stage("kitti2012", "kitti2012", "kitti2012", 34, 160, 500)

@@ -10,18 +10,23 @@
 from configs import default
 
 
-def get_config():
+def kitti_stage(name: str, train: str, val: str, val_size: int, num_pairs: int, epochs: int):
+    """A KITTI fine-tuning stage: lr 1e-3, divided by 10 after epoch 200 (the paper's rule)."""
     c = default.get_config()
-    c.name = "kitti_mix"
-    c.data.train = "kitti_mix"
-    c.data.val = "kitti2015"
-    c.data.val_size = 40
+    c.name = name
+    c.data.train = train
+    c.data.val = val
+    c.data.val_size = val_size
     t = c.train
-    t.num_epochs = 300
-    t.steps_per_epoch = 320 // 6  # 53 full batches of 6 per epoch (drop_remainder)
+    t.num_epochs = epochs
+    t.steps_per_epoch = num_pairs // t.batch_size  # full batches per epoch (drop_remainder)
     t.num_steps = t.num_epochs * t.steps_per_epoch
     t.lr_boundaries_epochs = (200,)
     t.lr_decay = 0.1
     t.checkpoint_every_steps = 1000
     t.eval_every_steps = 1000
     return c
+
+
+def get_config():
+    return kitti_stage("kitti_mix", "kitti_mix", "kitti2015", 40, 320, 300)

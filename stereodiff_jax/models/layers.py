@@ -11,7 +11,8 @@ the input gradient of a stride-2 conv is again lhs-dilated. So with `impl="fast"
 
   3x3x3, stride 1   "dcat": pad D, stack the three depth taps on channels, fold D into the
                     batch and run ONE 3x3 2-D conv (3C -> C_out). With C_out <= 4 (the
-                    cost heads) instead one matmul to all 27 taps and 27 shifted sums.
+                    cost heads) the forward is one matmul to all 27 taps and 27 shifted
+                    sums, with the depth-stacked form's gradients (custom VJP).
   3x3x3, stride 2   the strided lax conv forward (fast), with a custom VJP that takes the
                     gradients of the equivalent space-to-depth form: a 2x2x2 stride-1 conv
                     over 8C channels, itself run as a depth-stacked 2-D conv.
@@ -89,6 +90,33 @@ def _conv3d_s1_taps_matmul(x, k):
     return out
 
 
+def _conv3d_s1_dcat(x, k):
+    p = k.shape[0] // 2
+    xp = jnp.pad(x, ((0, 0), (p, p), (0, 0), (0, 0), (0, 0)))
+    return _conv3d_depth_stacked(xp, k, ((p, p), (p, p)))
+
+
+@jax.custom_vjp
+def _conv3d_s1_small_out(x, k):
+    return _conv3d_s1_taps_matmul(x, k)
+
+
+def _small_out_fwd(x, k):
+    return _conv3d_s1_taps_matmul(x, k), (x, k)
+
+
+def _small_out_bwd(res, g):
+    # The taps form's own backward scatters through 27 padded copies and is slow on
+    # XLA:CPU (measured 2.6 s vs 0.8 s for the finest head); the depth-stacked form's
+    # gradients are the same numbers, and its unused forward is removed by XLA.
+    x, k = res
+    _, vjp = jax.vjp(_conv3d_s1_dcat, x, k)
+    return vjp(g)
+
+
+_conv3d_s1_small_out.defvjp(_small_out_fwd, _small_out_bwd)
+
+
 def conv3d_s1(x: jax.Array, k: jax.Array, impl: str = "fast") -> jax.Array:
     """3x3x3 (or any odd cube) stride-1 conv with SAME zero padding. x [B,D,H,W,C]."""
     _check_impl(impl)
@@ -97,9 +125,8 @@ def conv3d_s1(x: jax.Array, k: jax.Array, impl: str = "fast") -> jax.Array:
         return lax.conv_general_dilated(x, k, (1, 1, 1), [(p, p)] * 3, dimension_numbers=_DN3,
                                         precision=lax.Precision.HIGHEST)
     if k.shape[-1] <= SMALL_COUT:
-        return _conv3d_s1_taps_matmul(x, k)
-    xp = jnp.pad(x, ((0, 0), (p, p), (0, 0), (0, 0), (0, 0)))
-    return _conv3d_depth_stacked(xp, k, ((p, p), (p, p)))
+        return _conv3d_s1_small_out(x, k)
+    return _conv3d_s1_dcat(x, k)
 
 
 # Per-axis selection tensors mapping a 3-tap kernel to its 2-tap phase/space-to-depth forms.
