@@ -220,3 +220,12 @@ def test_tfds_pack_round_trip(tmp_path):
     assert repr(packed) == repr(tfds_pack.PackedSource("synth_test", str(tmp_path), "train"))
     with pytest.raises(FileNotFoundError, match="nothing_here"):
         tfds_pack.PackedSource("nothing_here", str(tmp_path), "train")
+
+
+def test_pipeline_with_a_worker_process_gives_the_same_batches_shape():
+    loader = pipeline.make_train_loader(_PositionSource(), batch_size=2, crop=(8, 16), seed=3,
+                                        worker_count=1)
+    it = iter(loader)
+    b = next(it)
+    assert b["left"].shape == (2, 8, 16, 3) and b["disp"].shape == (2, 8, 16)
+    np.testing.assert_array_equal(np.diff(b["disp"] % 10000, axis=2), 1)
