@@ -96,25 +96,31 @@ def _conv3d_s1_dcat(x, k):
     return _conv3d_depth_stacked(xp, k, ((p, p), (p, p)))
 
 
-@jax.custom_vjp
-def _conv3d_s1_small_out(x, k):
-    return _conv3d_s1_taps_matmul(x, k)
+def forward_with_gradients_of(forward: Callable, reference: Callable) -> Callable:
+    """f(x, k) computed by `forward`, differentiated as `reference` (the same function).
+
+    Used where one form of a conv has the fast forward and another the fast gradients on
+    XLA:CPU. The reference's forward inside the VJP is unused and removed by XLA.
+    """
+
+    @jax.custom_vjp
+    def f(x, k):
+        return forward(x, k)
+
+    def fwd(x, k):
+        return forward(x, k), (x, k)
+
+    def bwd(res, g):
+        _, vjp = jax.vjp(reference, *res)
+        return vjp(g)
+
+    f.defvjp(fwd, bwd)
+    return f
 
 
-def _small_out_fwd(x, k):
-    return _conv3d_s1_taps_matmul(x, k), (x, k)
-
-
-def _small_out_bwd(res, g):
-    # The taps form's own backward scatters through 27 padded copies and is slow on
-    # XLA:CPU (measured 2.6 s vs 0.8 s for the finest head); the depth-stacked form's
-    # gradients are the same numbers, and its unused forward is removed by XLA.
-    x, k = res
-    _, vjp = jax.vjp(_conv3d_s1_dcat, x, k)
-    return vjp(g)
-
-
-_conv3d_s1_small_out.defvjp(_small_out_fwd, _small_out_bwd)
+# The taps form's own backward scatters through 27 padded copies and is slow on XLA:CPU
+# (measured 2.6 s vs 0.8 s for the finest head), so it takes the depth-stacked gradients.
+_conv3d_s1_small_out = forward_with_gradients_of(_conv3d_s1_taps_matmul, _conv3d_s1_dcat)
 
 
 def conv3d_s1(x: jax.Array, k: jax.Array, impl: str = "fast") -> jax.Array:
@@ -169,22 +175,8 @@ def _conv3d_s2_s2d(x, k):
     return _conv3d_depth_stacked(z, k2, ((0, 0), (0, 0)))
 
 
-@jax.custom_vjp
-def _conv3d_s2_hybrid(x, k):
-    return _conv3d_s2_lax(x, k)
-
-
-def _hybrid_fwd(x, k):
-    return _conv3d_s2_lax(x, k), (x, k)
-
-
-def _hybrid_bwd(res, g):
-    x, k = res
-    _, vjp = jax.vjp(_conv3d_s2_s2d, x, k)
-    return vjp(g)
-
-
-_conv3d_s2_hybrid.defvjp(_hybrid_fwd, _hybrid_bwd)
+# Strided lax forward (fast), gradients of the space-to-depth form (no lhs dilation).
+_conv3d_s2_hybrid = forward_with_gradients_of(_conv3d_s2_lax, _conv3d_s2_s2d)
 
 
 def conv3d_s2(x: jax.Array, k: jax.Array, impl: str = "fast") -> jax.Array:
