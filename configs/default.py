@@ -44,7 +44,7 @@ def get_config() -> ml_collections.ConfigDict:
     m.residual_y0 = True  # inferred: y0_hat = norm(D_ini) + U-Net (zero-init last conv)
     m.stop_grad_dini = False  # stop the gradient of D_ini inside the condition (ablation)
     m.refine_stride = 1  # the U-Net runs at H / refine_stride (1 = full resolution)
-    m.conv3d_impl = "fast"  # "fast" (CPU-friendly equivalent forms) or "lax" (XLA's own)
+    m.conv3d_impl = "auto"  # "fast" (CPU-friendly equivalent forms), "lax" (XLA's own), "auto" (fast on CPU)
     m.remat = False  # rematerialise hourglass and U-Net blocks to save training memory
 
     d = c.diffusion = ml_collections.ConfigDict()

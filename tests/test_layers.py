@@ -76,6 +76,12 @@ def test_stride2_needs_even_sizes_and_impl_is_checked():
         L.conv3d_s1(X, K, "cudnn")
 
 
+def test_auto_impl_is_fast_on_cpu():
+    assert L.resolve_impl("auto") == ("fast" if jax.default_backend() == "cpu" else "lax")
+    with pytest.raises(ValueError, match="conv3d_impl"):
+        L.resolve_impl("cudnn")
+
+
 def test_conv3d_module_same_params_for_both_impls():
     m_fast, m_lax = L.Conv3D(4, impl="fast"), L.Conv3D(4, impl="lax")
     v = m_fast.init(jax.random.PRNGKey(2), X)

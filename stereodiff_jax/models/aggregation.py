@@ -18,7 +18,7 @@ class Hourglass(nn.Module):
     """GwcNet hourglass: two stride-2 stages down, two transposed convs up, 1x1 redirects."""
 
     channels: int
-    impl: str = "fast"
+    impl: str = "auto"
 
     @nn.compact
     def __call__(self, x, train: bool):
@@ -39,7 +39,7 @@ class Gamma(nn.Module):
     """One scale's regulariser: volume [B, D, H, W, Cin] -> (C^A [B, D, H, W, c], cost [B, D, H, W])."""
 
     channels: int = 32
-    impl: str = "fast"
+    impl: str = "auto"
     remat: bool = False
 
     @nn.compact

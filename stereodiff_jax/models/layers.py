@@ -19,7 +19,8 @@ the input gradient of a stride-2 conv is again lhs-dilated. So with `impl="fast"
   transposed, x2    "phase": one dense 2x2x2 stride-1 conv emitting the 8 output parities as
                     channels, then depth-to-space.
 
-`impl="lax"` uses XLA's own convolutions (the reference forms; best on GPU). The tests check
+`impl="lax"` uses XLA's own convolutions (the reference forms; best on GPU); `impl="auto"`
+(the default) picks "fast" on the CPU backend and "lax" elsewhere. The tests check
 that the forms compute the same function and the same gradients.
 
 Transposed convolution semantics are PyTorch's `ConvTranspose3d(k=3, stride=2, padding=1,
@@ -44,6 +45,15 @@ he_fan_out = nn.initializers.variance_scaling(2.0, "fan_out", "normal")
 
 _DN3 = ("NDHWC", "DHWIO", "NDHWC")
 _DN2 = ("NHWC", "HWIO", "NHWC")
+
+
+def resolve_impl(impl: str) -> str:
+    """"auto" -> "fast" on the CPU backend (where it was measured faster), else "lax"."""
+    if impl == "auto":
+        return "fast" if jax.default_backend() == "cpu" else "lax"
+    if impl not in IMPLS:
+        raise ValueError(f"conv3d_impl must be 'auto' or one of {IMPLS}, got {impl!r}")
+    return impl
 
 
 def _check_impl(impl: str) -> None:
@@ -226,11 +236,12 @@ class Conv3D(nn.Module):
     strides: int = 1
     transpose: bool = False
     use_bias: bool = False
-    impl: str = "fast"
+    impl: str = "auto"
     kernel_init: Callable = he_fan_out
 
     @nn.compact
     def __call__(self, x):
+        impl = resolve_impl(self.impl)
         ks = self.kernel_size
         cin = x.shape[-1]
         kernel = self.param("kernel", self.kernel_init, (ks, ks, ks, cin, self.features))
@@ -238,15 +249,15 @@ class Conv3D(nn.Module):
         if self.transpose:
             if ks != 3 or self.strides != 2:
                 raise ValueError("transposed Conv3D supports kernel 3, stride 2 only")
-            y = conv_transpose3d_s2(x, kernel, self.impl)
+            y = conv_transpose3d_s2(x, kernel, impl)
         elif ks == 1:
             if self.strides != 1:
                 raise ValueError("1x1x1 Conv3D supports stride 1 only")
             y = jnp.einsum("bdhwc,co->bdhwo", x, kernel[0, 0, 0], precision=lax.Precision.HIGHEST)
         elif self.strides == 1:
-            y = conv3d_s1(x, kernel, self.impl)
+            y = conv3d_s1(x, kernel, impl)
         elif self.strides == 2:
-            y = conv3d_s2(x, kernel, self.impl)
+            y = conv3d_s2(x, kernel, impl)
         else:
             raise ValueError(f"Conv3D strides must be 1 or 2, got {self.strides}")
         if self.use_bias:
@@ -267,7 +278,7 @@ class ConvBN3D(nn.Module):
     strides: int = 1
     transpose: bool = False
     relu: bool = True
-    impl: str = "fast"
+    impl: str = "auto"
 
     @nn.compact
     def __call__(self, x, train: bool):

@@ -69,7 +69,7 @@ class ModelConfig:
     residual_y0: bool = True
     stop_grad_dini: bool = False
     refine_stride: int = 1
-    conv3d_impl: str = "fast"
+    conv3d_impl: str = "auto"
     remat: bool = False
 
     def __post_init__(self):
@@ -80,6 +80,8 @@ class ModelConfig:
             )
         if self.refine_stride not in (1, 2, 4):
             raise ValueError(f"refine_stride must be 1, 2 or 4, got {self.refine_stride}")
+        if self.conv3d_impl not in ("auto", "fast", "lax"):
+            raise ValueError(f"conv3d_impl must be 'auto', 'fast' or 'lax', got {self.conv3d_impl!r}")
         if self.sap_input not in ("l4", "gwc"):
             raise ValueError(f"sap_input must be 'l4' or 'gwc', got {self.sap_input!r}")
         gwc = self.channels[1] + self.channels[2] + self.channels[3]
