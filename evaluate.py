@@ -5,6 +5,9 @@ Dataset mode (prints the paper's tables, writes report.json and figures to --out
     python evaluate.py --checkpoint CKPT --dataset kitti2015 --root /data/kitti2015 --split val
     python evaluate.py --checkpoint CKPT --dataset sceneflow --root /data/sceneflow --steps 12
 
+Refinement diagnostics (does the U-Net use y, j and C'? where does refinement help?):
+    python evaluate.py --checkpoint CKPT --dataset synthetic --diagnose --out runs/diag
+
 Own-pair mode (any image size):
     python evaluate.py --checkpoint CKPT --left L.png --right R.png --out DIR
 writes DIR/disparity.pfm (refined), DIR/initial.pfm, DIR/disparity.png (16-bit KITTI
@@ -29,8 +32,8 @@ def _parse(argv):
     ap.add_argument("--checkpoint", help="checkpoint folder (a run's checkpoints/ or workdir)")
     ap.add_argument("--config", help="config file; default: the config saved with the checkpoint")
     ap.add_argument("--dataset", default=None, choices=[
-        "synthetic", "middlebury_bundled", "sceneflow", "kitti2015", "kitti2012", "middlebury",
-        "eth3d"])
+        "synthetic", "planes", "middlebury_bundled", "sceneflow", "kitti2015", "kitti2012",
+        "middlebury", "eth3d"])
     ap.add_argument("--root", default="", help="dataset root folder")
     ap.add_argument("--split", default=None, help="split (train/val/test/training...)")
     ap.add_argument("--steps", type=int, default=None, help="reverse diffusion steps")
@@ -41,6 +44,9 @@ def _parse(argv):
     ap.add_argument("--left")
     ap.add_argument("--right")
     ap.add_argument("--kitti_submission", default=None)
+    ap.add_argument("--diagnose", action="store_true",
+                    help="add the refinement diagnostics (trajectory, teacher-forced EPE per "
+                         "index, sensitivity to y and to C', edge / non-edge gain) to the report")
     ap.add_argument("--out", default="runs/eval")
     return ap.parse_args(argv)
 
@@ -75,7 +81,13 @@ def make_source(args, config):
         hw = tuple(config.data.synthetic_hw)
         return SyntheticStereo(size=args.max_pairs or 8, height=hw[0], width=hw[1],
                                max_disp=float(config.model.max_disp),
-                               seed=int(config.data.synthetic_seed) + 1)
+                               seed=int(config.data.synthetic_seed) + 1,
+                               object_range=tuple(config.data.get("synthetic_object_range",
+                                                                  (0.45, 0.95))))
+    if d == "planes":  # the second generator, never trained on
+        from stereodiff_jax.data.synthetic_planes import PlanesStereo
+
+        return PlanesStereo(size=args.max_pairs or 4, max_disp=float(config.model.max_disp))
     if d == "middlebury_bundled":
         return datasets.BundledMiddlebury()
     if d == "sceneflow":
@@ -150,9 +162,19 @@ def main(argv=None):
         with_sgbm=not args.no_sgbm, runtime_steps=rt)
     os.makedirs(args.out, exist_ok=True)
     full = {args.dataset: dict(evaluation.headline(report), details=report)}
+    text = evaluation.format_tables(args.dataset, report)
+    if args.diagnose:
+        from stereodiff_jax import diagnostics
+
+        diag = diagnostics.diagnose(variables, config, source, max_pairs=args.max_pairs,
+                                    num_steps=args.steps)
+        full[args.dataset]["diagnostics"] = diag
+        text += "\n" + diagnostics.format_diagnostics(args.dataset, diag)
     with open(os.path.join(args.out, "report.json"), "w") as f:
         json.dump(full, f, indent=2)
-    print(evaluation.format_tables(args.dataset, report))
+    with open(os.path.join(args.out, "report.md"), "w") as f:
+        f.write(text)
+    print(text)
     print(f"report: {os.path.abspath(os.path.join(args.out, 'report.json'))}")
     return full
 

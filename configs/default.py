@@ -28,13 +28,18 @@ def get_config() -> ml_collections.ConfigDict:
     m.num_groups = 40  # group-wise correlation groups (320 / 40 = 8 channels each)
     m.gamma_channels = 32  # hourglass width c (c / 2c / 4c)
     m.sap_input = "l4"  # SAP reads layer4 of the left image ("gwc": the 320-ch feature)
-    m.sap_scale_by_n = True  # inferred: o_s * N so SSB is resolution-invariant (spec 1.7)
+    # Spec 1.7 multiplied SSB's o_s by N (resolution invariance); measured harmful: C' grew to
+    # hundreds-thousands and the U-Net ignored y (issue 7). Off: the paper's equation as written.
+    m.sap_scale_by_n = False
     m.use_ssb = True  # spatial saliency block (Table 2 ablation)
     m.use_csb = True  # channel saliency block (Table 2 ablation)
     m.key_dim = 32  # cross-attention query/key width
     m.num_heads = 4  # cross-attention heads
     m.cond_channels = 32  # channels of C' in the condition (plus 1 for norm(D_ini))
     m.attention_residual = True  # inferred: C' = S + proj(attention) before the last 1x1
+    m.cond_norm = "layer"  # ours: per-pixel LayerNorm on C' so the condition stays O(1) ("none")
+    m.cond_image = False  # ours: add the left image to the condition (paper: Cat(C', D_ini) only)
+    m.norm = "batch"  # stereo-part normalisation: "batch" (GwcNet, paper) or "group" (tiny batches)
     m.unet_base = 32  # U-Net inner width
     m.unet_mults = (1, 2, 4, 8)  # width multipliers per level (H, H/2, H/4, H/8)
     m.unet_res_blocks = 2  # ResBlocks per encoder level (decoder: + 1)
@@ -55,6 +60,7 @@ def get_config() -> ml_collections.ConfigDict:
     d.start = "noise"  # sampler start: "noise" (paper) or "dini" (SDEdit-style from D_ini)
     d.clip_y0 = True  # clip y0_hat to [-1, 1] at inference, noise recomputed from it
     d.train_refine_scales = (0, 1, 2)  # scales whose D_ini is refined in training (0=coarsest)
+    d.train_sampler_index_fraction = 0.0  # ours: share of examples whose j is a sampler index
     d.eval_seed = 0  # fixed PRNG seed of the start noise at evaluation
 
     t = c.train = ml_collections.ConfigDict()
@@ -66,7 +72,13 @@ def get_config() -> ml_collections.ConfigDict:
     t.num_epochs = 20
     t.steps_per_epoch = 5909  # 35,454 Scene Flow pairs / batch 6
     t.num_steps = 20 * 5909  # total optimiser steps
+    t.lr_schedule = "piecewise"  # "piecewise" (paper: the boundaries above) or "cosine"
+    t.warmup_steps = 0  # "cosine" only: linear warm-up steps
+    t.lr_final_fraction = 0.0  # "cosine" only: final lr as a fraction of learning_rate
+    t.ema_decay = 0.0  # > 0: keep an EMA of the weights and evaluate with it (not in the paper)
     t.loss_weights = (0.5, 0.7, 1.0)  # eta_k, coarsest to finest
+    t.init_loss = "mse"  # penalty of the initial terms: "mse" (paper) or "smooth_l1"
+    t.refine_loss = "mse"  # penalty of the refined terms: "mse" (paper) or "smooth_l1"
     t.adam_b1 = 0.9
     t.adam_b2 = 0.999
     t.checkpoint_every_steps = 2000
@@ -90,5 +102,7 @@ def get_config() -> ml_collections.ConfigDict:
     da.synthetic_size = 20000  # procedural pairs in the synthetic training set
     da.synthetic_hw = (320, 640)  # rendered size; random crops of train.crop_size are taken
     da.synthetic_seed = 0  # training scenes; validation uses synthetic_seed + 1
+    da.synthetic_object_range = (0.45, 0.95)  # foreground disparities as fractions of D
+    da.synthetic_scale_range = (1.0, 1.0)  # training renders at synthetic_hw x s, s in range
     da.worker_count = 0  # grain worker processes (0 = in the training process)
     return c

@@ -33,19 +33,41 @@ def get_config():
     # only the finest scale in training (the option of architecture.md 1.13). The loss keeps
     # all three initial terms. Set (0, 1, 2) for the paper's six-term loss.
     c.diffusion.train_refine_scales = (2,)
+    # Start the sampler from norm(D_ini) noised to index 800 (what training saw there: 0.305 of
+    # the signal) rather than pure noise; measured 1.865 vs 1.988 px after one step (issue 7 (a)).
+    c.diffusion.start = "dini"
+    # Half of the training examples draw j from the sampler's own indices (800, 355, 88, 0).
+    c.diffusion.train_sampler_index_fraction = 0.5
+    # The CPU recipe (issue 7); the paper leaves all of these open. GroupNorm: batch 2 gives
+    # BatchNorm 16 values per channel at the hourglass bottleneck and running averages that
+    # do not match training's batch statistics.
+    m.norm = "group"
+    # The condition also carries the left image (full resolution): C' is H/4 upsampled, so
+    # without it the U-Net has no cue of where an edge lies within 4 px. Not the paper's.
+    m.cond_image = True
     t = c.train
     t.batch_size = 2
     t.crop_size = (128, 256)
     t.lr_boundaries_epochs = ()
     t.num_epochs = 1
-    t.steps_per_epoch = 400
-    t.num_steps = 400  # the demo budget: about 11 minutes of training on 2 CPU cores
-    t.checkpoint_every_steps = 100
+    t.steps_per_epoch = 480
+    t.num_steps = 480  # the demo budget: about 20 minutes of training on 2 CPU cores
+    t.lr_schedule = "cosine"  # warm-up then cosine decay over the short budget
+    t.warmup_steps = 30
+    t.lr_final_fraction = 0.05
+    t.ema_decay = 0.995  # evaluate with EMA weights (decay warmed up as (1 + t) / (10 + t))
+    t.init_loss = "smooth_l1"
+    t.refine_loss = "smooth_l1"
+    t.checkpoint_every_steps = 60
     t.log_every_steps = 10
-    t.eval_every_steps = 200
+    t.eval_every_steps = 0  # the learning-curve script evaluates; the demo evaluates at the end
     da = c.data
     da.train = "synthetic"
     da.val = "synthetic"
     da.val_size = 4
     da.synthetic_hw = (160, 320)
+    # Foreground disparities kept inside what the finest scale can regress (its last plane is
+    # 60 px at D = 64) and scenes rendered at 0.8-1.25x so crops show several zooms.
+    da.synthetic_object_range = (0.4, 0.85)
+    da.synthetic_scale_range = (0.8, 1.25)
     return c

@@ -26,6 +26,7 @@ def get_config():
     t.batch_size = 1
     t.crop_size = (64, 128)
     t.num_steps = 20
+    t.warmup_steps = 2
     t.steps_per_epoch = 20
     t.checkpoint_every_steps = 10
     t.log_every_steps = 5

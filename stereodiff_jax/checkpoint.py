@@ -123,10 +123,16 @@ def _abstract_train_state(config: ml_collections.ConfigDict, sharding=None):
 def restore_variables(checkpoint_dir: str, step: Optional[int] = None):
     """Loads a checkpoint for inference: (variables {"params", "batch_stats"}, config).
 
-    `checkpoint_dir` is the folder holding the numbered steps (a run's `<workdir>/checkpoints`)
-    or a run's workdir.
+    The parameters are the run's EMA weights when it kept them (`train.ema_decay` > 0).
+
+    `checkpoint_dir` is the folder holding the numbered steps (a run's `<workdir>/checkpoints`),
+    a run's workdir, or a weights folder written by `stereodiff_jax.weights.save_weights`.
     """
     d = os.path.abspath(checkpoint_dir)
+    from stereodiff_jax import weights
+
+    if weights.is_weights_folder(d):  # shipped inference weights (stereodiff_jax.weights)
+        return weights.load_weights(d)
     if os.path.isdir(os.path.join(d, "checkpoints")):
         d = os.path.join(d, "checkpoints")
     if not os.path.isdir(d):
@@ -138,4 +144,6 @@ def restore_variables(checkpoint_dir: str, step: Optional[int] = None):
         state, _, _ = ck.restore(_abstract_train_state(config), config, step)
     finally:
         ck.close()
-    return {"params": state.params, "batch_stats": state.batch_stats}, config
+    from stereodiff_jax.training import inference_variables
+
+    return inference_variables(state), config

@@ -34,10 +34,11 @@ def main(argv=None) -> dict:
 
     logging.set_verbosity(logging.WARNING)  # orbax logs every save at INFO
 
-    from stereodiff_jax import evaluation
+    from stereodiff_jax import diagnostics, evaluation
     from stereodiff_jax.config_utils import load_config
     from stereodiff_jax.data.datasets import BundledMiddlebury
     from stereodiff_jax.data.synthetic import SyntheticStereo
+    from stereodiff_jax.data.synthetic_planes import PlanesStereo
     from stereodiff_jax.trainer import train
 
     config = load_config(args.config)
@@ -47,24 +48,38 @@ def main(argv=None) -> dict:
     t0 = time.perf_counter()
     result = train(config, args.out)
     train_s = time.perf_counter() - t0
-    variables = {"params": result.state.params, "batch_stats": result.state.batch_stats}
+    from stereodiff_jax.training import inference_variables
+
+    variables = inference_variables(result.state)
 
     hw = tuple(config.data.synthetic_hw)
     held_out = SyntheticStereo(size=args.eval_pairs, height=hw[0], width=hw[1],
                                max_disp=float(config.model.max_disp),
-                               seed=int(config.data.synthetic_seed) + 1)
+                               seed=int(config.data.synthetic_seed) + 1,
+                               object_range=tuple(config.data.synthetic_object_range))
     figs = os.path.join(args.out, "figures")
     t1 = time.perf_counter()
     reports = {
         "synthetic_heldout": evaluation.evaluate_source(
             variables, config, held_out, name="synthetic", num_steps=args.steps, out_dir=figs,
             num_figures=2, runtime_steps=(1, 2, 4, 8, 12)),
+        "planes_heldout": evaluation.evaluate_source(
+            variables, config, PlanesStereo(size=4, max_disp=float(config.model.max_disp)),
+            name="planes", num_steps=args.steps, out_dir=figs, num_figures=1),
         "middlebury_motorcycle": evaluation.evaluate_source(
             variables, config, BundledMiddlebury(), name="middlebury_motorcycle",
             num_steps=args.steps, out_dir=figs, num_figures=1),
     }
+    steps_cmp = {}  # the sampler matters: 1 vs 4 reverse steps on the same pairs
+    for k in (1, 4):
+        r = evaluation.evaluate_source(variables, config, held_out, name="synthetic",
+                                       num_steps=k, with_sgbm=False, num_figures=0)
+        steps_cmp[str(k)] = evaluation.headline(r)["refined"]["epe"]
+    diag = diagnostics.diagnose(variables, config, held_out, max_pairs=4, num_steps=args.steps)
     eval_s = time.perf_counter() - t1
     full = {name: dict(evaluation.headline(r), details=r) for name, r in reports.items()}
+    full["synthetic_heldout"]["refined_epe_by_steps"] = steps_cmp
+    full["synthetic_heldout"]["diagnostics"] = diag
     full["run"] = {"config": os.path.relpath(args.config, _REPO), "train_steps": result.step,
                    "train_seconds_this_call": train_s, "eval_seconds": eval_s,
                    "device": str(jax.devices()[0].device_kind),
@@ -80,6 +95,9 @@ def main(argv=None) -> dict:
           f"({full['run']['device']}).", ""]
     for name, r in reports.items():
         md.append(evaluation.format_tables(name, r))
+    md += ["Refined EPE on the held-out synthetic pairs by reverse steps: "
+           + ", ".join(f"{k} step(s) {v:.3f} px" for k, v in steps_cmp.items()), "",
+           diagnostics.format_diagnostics("synthetic held-out", diag)]
     md += ["Figures (input, initial, refined, ground truth, errors, SGBM): `figures/`.", ""]
     with open(os.path.join(args.out, "report.md"), "w") as f:
         f.write("\n".join(md))

@@ -23,7 +23,7 @@ import numpy as np
 from stereodiff_jax import baselines, inference, metrics, viz
 
 METHODS = ("initial", "refined", "sgbm")
-BOUNDED_SOURCES = ("sceneflow", "synthetic")
+BOUNDED_SOURCES = ("sceneflow", "synthetic", "planes")
 
 
 def _masks(sample: dict, max_disp: float, bounded: bool) -> dict:
@@ -64,7 +64,12 @@ def evaluate_source(variables, config, source, *, name: str, num_steps: Optional
     """Scores `source` and returns {"methods": {method: summary}, "runtime_s", "num_pairs"}.
 
     Each summary is `ErrorAccumulator.summary()`: pooled and image_mean, per region.
+    With `variables=None` only SGBM is scored (a reference computed once).
     """
+    if variables is None:
+        if not with_sgbm:
+            raise ValueError("variables=None scores SGBM only; with_sgbm must be True")
+        return _score_sgbm_only(config, source, name=name, max_pairs=max_pairs)
     D = float(config.model.max_disp)
     steps = int(num_steps or config.diffusion.num_steps)
     n = len(source) if max_pairs is None else min(len(source), int(max_pairs))
@@ -103,6 +108,18 @@ def evaluate_source(variables, config, source, *, name: str, num_steps: Optional
         report["runtime_s"] = {"per_pair": rt, "image_size": list(s["left"].shape[:2]),
                                "device": str(jax.devices()[0].device_kind)}
     return report
+
+
+def _score_sgbm_only(config, source, *, name: str, max_pairs: Optional[int]) -> dict:
+    D = float(config.model.max_disp)
+    n = len(source) if max_pairs is None else min(len(source), int(max_pairs))
+    acc = metrics.ErrorAccumulator()
+    for i in range(n):
+        s = source[i]
+        m = _masks(s, D, name in BOUNDED_SOURCES)
+        acc.update(baselines.sgbm(s["left"], s["right"], max_disp=int(D)),
+                   np.where(m["all"], s["disp"], 0.0), m)
+    return {"num_pairs": n, "methods": {"sgbm": acc.summary()}}
 
 
 def headline(report: dict) -> dict:

@@ -69,6 +69,7 @@ def pad_to_multiple(
     axes: Optional[Sequence[int]] = None,
     mode: str = "top_right",
     value: float = 0.0,
+    fill: str = "constant",
 ):
     """Pads the spatial axes of `x` with `value` up to multiples of `multiple`.
 
@@ -78,6 +79,9 @@ def pad_to_multiple(
       axes: the (height, width) axes, inferred from the rank when None.
       mode: where the pad goes: "top_right" (default), "bottom_right" or "center".
       value: the constant pad value.
+      fill: "constant" (with `value`) or "reflect" (mirror without repeating the border
+        row; falls back to "symmetric" where the pad is wider than the image). A top pad by
+        vertical reflection is itself a valid rectified stereo pair.
 
     Returns:
       (padded, Padding) where `unpad(padded, padding)` gives back `x` exactly.
@@ -91,7 +95,13 @@ def pad_to_multiple(
     cfg = [(0, 0)] * x.ndim
     cfg[ha] = (pad.top, pad.bottom)
     cfg[wa] = (pad.left, pad.right)
-    return xp.pad(x, cfg, mode="constant", constant_values=value), pad
+    if fill == "constant":
+        return xp.pad(x, cfg, mode="constant", constant_values=value), pad
+    if fill == "reflect":
+        small = any(w > int(x.shape[a]) - 1 for a, (lo, hi) in ((ha, cfg[ha]), (wa, cfg[wa]))
+                    for w in (lo, hi))
+        return xp.pad(x, cfg, mode="symmetric" if small else "reflect"), pad
+    raise ValueError(f"fill must be 'constant' or 'reflect', got {fill!r}")
 
 
 def unpad(x, padding: Padding, *, axes: Optional[Sequence[int]] = None):

@@ -1,6 +1,6 @@
 """`predict`: a stereo pair of any size -> refined disparity, initial disparity, confidence.
 
-Pipeline: normalise to [-1, 1], pad (top and right, zeros = mid grey) to multiples of 64,
+Pipeline: normalise to [-1, 1], pad (top and right, reflected) to multiples of 64,
 run the stereo part once, take the finest scale's condition, run the deterministic sparse
 sampler over `sampling_indices(num_steps)` (exactly num_steps U-Net calls), denormalise,
 resize to the input resolution when the U-Net ran at a stride, and crop the pad away.
@@ -63,6 +63,15 @@ def init_variables(config: ml_collections.ConfigDict, key: jax.Array) -> dict:
     return init_model_variables(model_config(config), key, int(h), int(w))
 
 
+def start_state(settings: SamplerSettings, schedule, cond, noise):
+    """The sampler's start y^[j_max]: pure noise ("noise", the paper) or norm(D_ini) noised
+    to j_max in closed form ("dini", SDEdit-style: the signal fraction training saw there)."""
+    if settings.start == "dini":
+        j0 = jnp.full((noise.shape[0],), max(settings.indices), jnp.int32)
+        return sched_lib.q_sample(schedule, cond[..., -1], j0, noise)
+    return noise
+
+
 def predict_padded(variables, left, right, key, *, settings: SamplerSettings):
     """The jit-able core. left/right float [-1, 1], [B, H, W, 3] with H, W multiples of 64.
 
@@ -76,11 +85,7 @@ def predict_padded(variables, left, right, key, *, settings: SamplerSettings):
     hr, wr = cond.shape[1], cond.shape[2]
     schedule = sched_lib.cosine_schedule(settings.num_timesteps, settings.cosine_s)
     noise = jax.random.normal(key, (B, hr, wr), jnp.float32)
-    if settings.start == "dini":
-        j0 = jnp.full((B,), max(settings.indices), jnp.int32)
-        y_init = sched_lib.q_sample(schedule, cond[..., -1], j0, noise)
-    else:
-        y_init = noise
+    y_init = start_state(settings, schedule, cond, noise)
 
     def denoise_fn(y, j, c):
         return model.apply(variables, y, j, c, method=StereoDiffuer.denoise)
@@ -96,8 +101,14 @@ def predict_padded(variables, left, right, key, *, settings: SamplerSettings):
 _predict_jit = jax.jit(predict_padded, static_argnames=("settings",))
 
 
-def prepare_pair(left: np.ndarray, right: np.ndarray):
-    """uint8 RGB pair -> padded float [-1, 1] batch of one, plus the Padding."""
+PAD_FILL = "reflect"
+
+
+def prepare_pair(left: np.ndarray, right: np.ndarray, pad_fill: Optional[str] = None):
+    """uint8 RGB pair -> padded float [-1, 1] batch of one, plus the Padding.
+
+    pad_fill: "reflect" (default) or "constant" (zeros = mid grey).
+    """
     check_stereo_pair(left, right)
     for name, img in (("left", left), ("right", right)):
         a = np.asarray(img)
@@ -105,14 +116,16 @@ def prepare_pair(left: np.ndarray, right: np.ndarray):
             raise ValueError(f"{name} image must be [H, W, 3] RGB, got shape {a.shape}")
     l = np.asarray(left, np.float32) / 127.5 - 1.0
     r = np.asarray(right, np.float32) / 127.5 - 1.0
-    lp, pad = pad_to_multiple(l, SIZE_MULTIPLE)
-    rp, _ = pad_to_multiple(r, SIZE_MULTIPLE)
+    # Reflected, not grey, padding: training never sees constant rows, and a constant band
+    # shifts GroupNorm's per-image statistics (issue 7 (b)); the pad is cropped away after.
+    lp, pad = pad_to_multiple(l, SIZE_MULTIPLE, fill=pad_fill or PAD_FILL)
+    rp, _ = pad_to_multiple(r, SIZE_MULTIPLE, fill=pad_fill or PAD_FILL)
     return lp[None], rp[None], pad
 
 
 def predict(variables, left: np.ndarray, right: np.ndarray, *,
             config: ml_collections.ConfigDict, num_steps: int = 4,
-            key: Optional[jax.Array] = None) -> Prediction:
+            key: Optional[jax.Array] = None, pad_fill: Optional[str] = None) -> Prediction:
     """Predicts the disparity of a rectified pair of any size.
 
     Args:
@@ -121,6 +134,8 @@ def predict(variables, left: np.ndarray, right: np.ndarray, *,
       config: the config the variables belong to.
       num_steps: reverse diffusion steps (U-Net calls).
       key: PRNG key of the start noise; `config.diffusion.eval_seed` when None.
+      pad_fill: how the pair is padded to multiples of 64: "reflect" or "constant" (grey);
+        `inference.PAD_FILL` ("reflect") when None.
 
     Returns:
       A `Prediction` with `refined`, `initial` and `confidence`, each [H, W] float32.
@@ -128,7 +143,7 @@ def predict(variables, left: np.ndarray, right: np.ndarray, *,
     settings = SamplerSettings.from_config(config, num_steps)
     if key is None:
         key = jax.random.PRNGKey(int(config.diffusion.eval_seed))
-    lp, rp, pad = prepare_pair(left, right)
+    lp, rp, pad = prepare_pair(left, right, pad_fill or PAD_FILL)
     refined, initial, conf = _predict_jit(variables, jnp.asarray(lp), jnp.asarray(rp), key,
                                           settings=settings)
     out = [np.asarray(unpad(np.asarray(x)[0], pad), np.float32) for x in (refined, initial, conf)]

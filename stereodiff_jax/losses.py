@@ -23,9 +23,23 @@ def training_valid_mask(gt: jax.Array, max_disp: float, valid=None) -> jax.Array
 
 def masked_mse(pred: jax.Array, gt: jax.Array, valid: jax.Array) -> jax.Array:
     """Mean of (pred - gt)^2 over valid pixels; 0 when there is none."""
+    return masked_loss(pred, gt, valid, "mse")
+
+
+def masked_loss(pred: jax.Array, gt: jax.Array, valid: jax.Array, kind: str = "mse") -> jax.Array:
+    """Mean over valid pixels of (e)^2 ("mse", the paper) or smooth L1 with beta = 1 px
+    ("smooth_l1": 0.5 e^2 for |e| < 1, |e| - 0.5 beyond, as PSMNet / GwcNet train); 0 when no
+    pixel is valid."""
     v = valid.astype(pred.dtype)
     diff = jnp.where(valid, pred - jnp.where(valid, gt, 0.0), 0.0)
-    return jnp.sum(v * diff**2) / jnp.maximum(jnp.sum(v), 1.0)
+    if kind == "mse":
+        per = diff**2
+    elif kind == "smooth_l1":
+        a = jnp.abs(diff)
+        per = jnp.where(a < 1.0, 0.5 * diff**2, a - 0.5)
+    else:
+        raise ValueError(f"loss must be 'mse' or 'smooth_l1', got {kind!r}")
+    return jnp.sum(v * per) / jnp.maximum(jnp.sum(v), 1.0)
 
 
 def stereodiffuer_loss(
@@ -36,6 +50,8 @@ def stereodiffuer_loss(
     *,
     refine_scales: Sequence[int] = (0, 1, 2),
     weights: Sequence[float] = (0.5, 0.7, 1.0),
+    init_loss: str = "mse",
+    refine_loss: str = "mse",
 ) -> tuple[jax.Array, dict]:
     """The weighted multi-scale MSE.
 
@@ -45,6 +61,8 @@ def stereodiffuer_loss(
       gt: [B, H, W] ground truth (px); valid: [B, H, W] bool (0 < gt < D already applied).
       refine_scales: which k each row of disp_ref belongs to.
       weights: eta_k.
+      init_loss, refine_loss: the per-pixel penalty of the initial / refined terms
+        ("mse", the paper's, or "smooth_l1"; see `masked_loss`).
 
     Returns:
       (loss, {"init_k": mse, "ref_k": mse, ...}).
@@ -57,9 +75,9 @@ def stereodiffuer_loss(
     terms = {}
     total = 0.0
     for k in range(K):
-        terms[f"init_{k}"] = masked_mse(disp_init[k], gt, valid)
+        terms[f"init_{k}"] = masked_loss(disp_init[k], gt, valid, init_loss)
         total = total + weights[k] * terms[f"init_{k}"]
     for row, k in enumerate(refine_scales):
-        terms[f"ref_{k}"] = masked_mse(disp_ref[row], gt, valid)
+        terms[f"ref_{k}"] = masked_loss(disp_ref[row], gt, valid, refine_loss)
         total = total + weights[k] * terms[f"ref_{k}"]
     return total, terms

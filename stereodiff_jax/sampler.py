@@ -36,6 +36,7 @@ def reverse_sample(
     cond: Any,
     *,
     clip_y0: Optional[tuple[float, float]] = None,
+    return_all: bool = False,
 ) -> jax.Array:
     """Runs the deterministic reverse process over `indices` and returns the final y0_hat.
 
@@ -48,8 +49,11 @@ def reverse_sample(
       clip_y0: optional (lo, hi). Each y0_hat is clipped to it and the implied noise is
         recomputed from the clipped value (architecture.md 1.15). None disables clipping.
 
+      return_all: also return every evaluation's y0_hat (diagnostics).
+
     Returns:
-      y0_hat of the evaluation at the smallest index, with the shape of `y_init`.
+      y0_hat of the evaluation at the smallest index, with the shape of `y_init`; with
+      `return_all`, (that, [n, ...] the y0_hat of every evaluation, largest index first).
     """
     asc = validate_indices(indices, schedule.num_timesteps)
     desc = asc[::-1]
@@ -79,8 +83,8 @@ def reverse_sample(
         b_c = schedule.sqrt_one_minus_alpha_bar[jc]
         eps_hat = (y - a_c * y0_hat) / b_c
         y_next = schedule.sqrt_alpha_bar[jn] * y0_hat + schedule.sqrt_one_minus_alpha_bar[jn] * eps_hat
-        return (y_next.astype(y.dtype), y0_hat), None
+        return (y_next.astype(y.dtype), y0_hat), (y0_hat if return_all else None)
 
     init = (y_init, jnp.zeros_like(y_init))
-    (_, y0_final), _ = jax.lax.scan(step, init, (j_cur, j_next))
-    return y0_final
+    (_, y0_final), all_y0 = jax.lax.scan(step, init, (j_cur, j_next))
+    return (y0_final, all_y0) if return_all else y0_final

@@ -20,7 +20,7 @@ import dataclasses
 import json
 import os
 import time
-from typing import Optional
+from typing import Callable, Optional
 
 import jax
 import ml_collections
@@ -47,7 +47,10 @@ def build_source(config: ml_collections.ConfigDict, which: str = "train"):
         size = int(d.synthetic_size) if which == "train" else max(int(d.val_size), 1)
         seed = int(d.synthetic_seed) + (0 if which == "train" else 1)
         return SyntheticStereo(size=size, height=hw[0], width=hw[1],
-                               max_disp=float(config.model.max_disp), seed=seed)
+                               max_disp=float(config.model.max_disp), seed=seed,
+                               object_range=tuple(d.get("synthetic_object_range", (0.45, 0.95))),
+                               scale_range=tuple(d.get("synthetic_scale_range", (1.0, 1.0)))
+                               if which == "train" else (1.0, 1.0))
     if name == "sceneflow":
         return datasets.SceneFlow(d.sceneflow_root, "train" if which == "train" else "test",
                                   passes=tuple(d.sceneflow_passes),
@@ -110,7 +113,7 @@ def validate(state, config, source, max_pairs: int) -> dict:
     """EPE of the initial and refined maps on the first `max_pairs` pairs (predict path)."""
     from stereodiff_jax import inference, metrics
 
-    variables = {"params": state.params, "batch_stats": state.batch_stats}
+    variables = training.inference_variables(state)
     acc_i, acc_r = metrics.ErrorAccumulator(), metrics.ErrorAccumulator()
     for i in range(min(max_pairs, len(source))):
         s = source[i]
@@ -125,8 +128,12 @@ def validate(state, config, source, max_pairs: int) -> dict:
 
 
 def train(config: ml_collections.ConfigDict, workdir: str, *, progress: bool = True,
-          crash_after_step: Optional[int] = None) -> RunResult:
+          crash_after_step: Optional[int] = None,
+          on_step: Optional[Callable[[int, training.TrainState], bool]] = None) -> RunResult:
     """Trains (or resumes) a run in `workdir`; returns the final state.
+
+    on_step: called as on_step(step, state) after every optimiser step (on every process);
+    returning True saves a checkpoint at that step and ends the run early (a time budget).
 
     crash_after_step: testing hook; the process exits abruptly (os._exit) right after that
     step's checkpoint save was started, the way a killed job would.
@@ -205,8 +212,9 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, progress: bool = T
             step += 1
             if bar is not None:
                 bar.update(1)
-            do_log = step % int(t_cfg.log_every_steps) == 0 or step == num_steps
-            do_ckpt = step % int(t_cfg.checkpoint_every_steps) == 0 or step == num_steps
+            stop = bool(on_step(step, state)) if on_step is not None else False
+            do_log = step % int(t_cfg.log_every_steps) == 0 or step == num_steps or stop
+            do_ckpt = step % int(t_cfg.checkpoint_every_steps) == 0 or step == num_steps or stop
             if do_log or do_ckpt:
                 host = {k: float(v) for k, v in jax.device_get(metrics).items()}
                 if not (np.isfinite(host["loss"]) and np.isfinite(host["grad_norm"])):
@@ -233,6 +241,8 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, progress: bool = T
                 rec["step"] = step
                 if is_main:
                     _log(log_path, rec)
+            if stop:
+                break
     finally:
         ckpt.wait()
         ckpt.close()

@@ -16,7 +16,6 @@ import dataclasses
 import functools
 from typing import Any
 
-import flax.core
 import jax
 import jax.numpy as jnp
 import ml_collections
@@ -37,6 +36,13 @@ from stereodiff_jax.models.stereodiffuer import ModelConfig, StereoDiffuer, init
 
 class TrainState(train_state.TrainState):
     batch_stats: Any = None
+    ema_params: Any = None  # exponential moving average of params (None when train.ema_decay = 0)
+
+
+def inference_variables(state: TrainState) -> dict:
+    """The variables to evaluate with: the EMA parameters when the run keeps them."""
+    params = state.params if state.ema_params is None else state.ema_params
+    return {"params": params, "batch_stats": state.batch_stats}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,6 +54,11 @@ class StepSettings:
     cosine_s: float = 0.008
     refine_scales: tuple = (0, 1, 2)
     loss_weights: tuple = (0.5, 0.7, 1.0)
+    init_loss: str = "mse"
+    refine_loss: str = "mse"
+    ema_decay: float = 0.0
+    sampler_indices: tuple = ()
+    sampler_index_fraction: float = 0.0
 
     @classmethod
     def from_config(cls, config: ml_collections.ConfigDict) -> "StepSettings":
@@ -55,18 +66,57 @@ class StepSettings:
         if not scales or any(k not in (0, 1, 2) for k in scales) or len(set(scales)) != len(scales):
             raise ValueError(f"diffusion.train_refine_scales must be distinct values of (0, 1, 2), "
                              f"got {scales}")
+        t = config.train
+        for field in ("init_loss", "refine_loss"):
+            if t.get(field, "mse") not in LOSSES:
+                raise ValueError(f"train.{field} must be one of {LOSSES}, got {t.get(field)!r}")
+        decay = float(t.get("ema_decay", 0.0))
+        if not 0.0 <= decay < 1.0:
+            raise ValueError(f"train.ema_decay must be in [0, 1), got {decay}")
+        d = config.diffusion
+        frac = float(d.get("train_sampler_index_fraction", 0.0))
+        if not 0.0 <= frac <= 1.0:
+            raise ValueError(f"diffusion.train_sampler_index_fraction must be in [0, 1], got {frac}")
+        sampler_idx = sched_lib.sampling_indices(int(d.num_steps), int(d.num_timesteps),
+                                                 single_step=str(d.single_step)) if frac else ()
         return cls(model=model_config(config),
                    num_timesteps=int(config.diffusion.num_timesteps),
                    cosine_s=float(config.diffusion.cosine_s),
                    refine_scales=scales,
-                   loss_weights=tuple(float(w) for w in config.train.loss_weights))
+                   loss_weights=tuple(float(w) for w in t.loss_weights),
+                   init_loss=str(t.get("init_loss", "mse")),
+                   refine_loss=str(t.get("refine_loss", "mse")),
+                   ema_decay=decay,
+                   sampler_indices=tuple(int(j) for j in sampler_idx),
+                   sampler_index_fraction=frac)
+
+
+LOSSES = ("mse", "smooth_l1")
+LR_SCHEDULES = ("piecewise", "cosine")
 
 
 def learning_rate_schedule(config: ml_collections.ConfigDict) -> optax.Schedule:
-    """Piecewise constant: lr multiplied by lr_decay once the 0-based epoch reaches each boundary."""
+    """The learning rate against the optimiser step.
+
+    "piecewise" (the paper): lr multiplied by lr_decay once the 0-based epoch reaches each
+    boundary. "cosine" (ours, for short CPU budgets): linear warm-up over
+    `train.warmup_steps`, then cosine decay to `lr * train.lr_final_fraction` at
+    `train.num_steps`.
+    """
     t = config.train
-    bounds = {int(e) * int(t.steps_per_epoch): float(t.lr_decay) for e in t.lr_boundaries_epochs}
-    return optax.piecewise_constant_schedule(float(t.learning_rate), bounds)
+    kind = t.get("lr_schedule", "piecewise")
+    if kind == "piecewise":
+        bounds = {int(e) * int(t.steps_per_epoch): float(t.lr_decay)
+                  for e in t.lr_boundaries_epochs}
+        return optax.piecewise_constant_schedule(float(t.learning_rate), bounds)
+    if kind == "cosine":
+        lr, total = float(t.learning_rate), int(t.num_steps)
+        warm = int(t.get("warmup_steps", 0))
+        if not 0 <= warm < total:
+            raise ValueError(f"train.warmup_steps={warm} must be in [0, num_steps={total})")
+        return optax.warmup_cosine_decay_schedule(
+            0.0 if warm else lr, lr, warm, total, end_value=lr * float(t.get("lr_final_fraction", 0.0)))
+    raise ValueError(f"train.lr_schedule must be one of {LR_SCHEDULES}, got {kind!r}")
 
 
 def make_optimizer(config: ml_collections.ConfigDict) -> optax.GradientTransformation:
@@ -80,12 +130,17 @@ def create_train_state(config: ml_collections.ConfigDict, key: jax.Array) -> Tra
     cfg = model_config(config)
     h, w = config.train.crop_size
     variables = init_model_variables(cfg, key, int(h), int(w))
-    return TrainState.create(
+    ema = float(config.train.get("ema_decay", 0.0)) > 0
+    state = TrainState.create(
         apply_fn=StereoDiffuer(cfg).apply,
         params=variables["params"],
-        batch_stats=variables.get("batch_stats", flax.core.FrozenDict()),
+        batch_stats=variables.get("batch_stats", {}),  # {} (not FrozenDict): what apply returns
         tx=make_optimizer(config),
+        ema_params=jax.tree_util.tree_map(jnp.copy, variables["params"]) if ema else None,
     )
+    # A strong int32 step: TrainState.create's Python 0 is weakly typed, the step after
+    # apply_gradients is not, and the jitted step would compile twice.
+    return state.replace(step=jnp.asarray(0, jnp.int32))
 
 
 def normalize_images(x: jax.Array) -> jax.Array:
@@ -103,7 +158,7 @@ def compute_loss(params, batch_stats, batch, key, settings: StepSettings, train:
     variables = {"params": params, "batch_stats": batch_stats}
     if train:
         out, updates = model.apply(variables, left, right, train=True, mutable=["batch_stats"])
-        new_stats = updates["batch_stats"]
+        new_stats = updates.get("batch_stats", batch_stats)
     else:
         out = model.apply(variables, left, right, train=False)
         new_stats = batch_stats
@@ -122,15 +177,22 @@ def compute_loss(params, batch_stats, batch, key, settings: StepSettings, train:
     cond = out.condition[jnp.asarray(ks)].reshape(kb, hr, wr, -1)
 
     schedule = sched_lib.cosine_schedule(settings.num_timesteps, settings.cosine_s)
-    kj, ke = jax.random.split(key)
+    kj, ke, ks_, ku = jax.random.split(key, 4)
     j = jax.random.randint(kj, (kb,), 0, settings.num_timesteps, dtype=jnp.int32)
+    if settings.sampler_index_fraction > 0:
+        # With this probability an example's index is one the sampler visits (ours; the
+        # paper draws j uniformly): more of a short budget goes to the states inference sees.
+        idx = jnp.asarray(settings.sampler_indices, jnp.int32)
+        j_s = idx[jax.random.randint(ks_, (kb,), 0, idx.shape[0])]
+        j = jnp.where(jax.random.uniform(ku, (kb,)) < settings.sampler_index_fraction, j_s, j)
     eps = jax.random.normal(ke, y0.shape, y0.dtype)
     y_j = sched_lib.q_sample(schedule, y0, j, eps)
     y0_hat = model.apply(variables, y_j, j, cond, method=StereoDiffuer.denoise)
     d_ref = denormalize_disparity(resize_map(y0_hat, H, W), cfg.max_disp).reshape(len(ks), B, H, W)
 
     loss, terms = stereodiffuer_loss(out.disp_init, d_ref, gt, valid, refine_scales=ks,
-                                     weights=settings.loss_weights)
+                                     weights=settings.loss_weights, init_loss=settings.init_loss,
+                                     refine_loss=settings.refine_loss)
     finest = out.disp_init.shape[0] - 1
     nvalid = jnp.maximum(jnp.sum(valid), 1)
     metrics = dict(terms)
@@ -144,6 +206,18 @@ def compute_loss(params, batch_stats, batch, key, settings: StepSettings, train:
     return loss, (metrics, new_stats)
 
 
+def ema_update(ema, params, step, decay: float):
+    """ema <- d ema + (1 - d) params with d = min(decay, (1 + step) / (10 + step)).
+
+    The warm-up of d (as diffusion codebases do) keeps the average from remembering the
+    random initialisation for ~1 / (1 - decay) steps; `step` is the step count before this
+    update (0 for the first).
+    """
+    t = jnp.asarray(step, jnp.float32)
+    d = jnp.minimum(decay, (1.0 + t) / (10.0 + t))
+    return jax.tree_util.tree_map(lambda e, p: d * e + (1.0 - d) * p, ema, params)
+
+
 def train_step(state: TrainState, batch: dict, key: jax.Array, *, settings: StepSettings):
     """One optimiser step. Pure: (state, batch, key) -> (new state, metrics).
 
@@ -155,6 +229,9 @@ def train_step(state: TrainState, batch: dict, key: jax.Array, *, settings: Step
     (loss, (metrics, new_stats)), grads = grad_fn(state.params, state.batch_stats, batch, key,
                                                   settings)
     new_state = state.apply_gradients(grads=grads, batch_stats=new_stats)
+    if settings.ema_decay > 0:
+        new_state = new_state.replace(ema_params=ema_update(
+            state.ema_params, new_state.params, state.step, settings.ema_decay))
     metrics = dict(metrics)
     metrics["grad_norm"] = optax.tree.norm(grads)
     metrics["lr"] = state.opt_state.hyperparams["learning_rate"]

@@ -229,3 +229,42 @@ def test_pipeline_with_a_worker_process_gives_the_same_batches_shape():
     b = next(it)
     assert b["left"].shape == (2, 8, 16, 3) and b["disp"].shape == (2, 8, 16)
     np.testing.assert_array_equal(np.diff(b["disp"] % 10000, axis=2), 1)
+
+
+def test_synthetic_scale_and_object_range():
+    ds = SyntheticStereo(size=6, height=64, width=128, max_disp=64.0, seed=2,
+                         object_range=(0.5, 0.6), scale_range=(0.75, 1.5))
+    sizes = set()
+    for i in range(len(ds)):
+        s = ds[i]
+        h, w = s["disp"].shape
+        assert 48 <= h <= 96 and 96 <= w <= 192 and abs(w / h - 2) < 0.1
+        sizes.add((h, w))
+        assert s["disp"].max() <= 0.6 * 64 + 1e-4
+    assert len(sizes) > 1
+    np.testing.assert_array_equal(ds[3]["left"], ds[3]["left"])
+
+
+def test_planes_generator_is_deterministic_and_geometrically_exact():
+    from stereodiff_jax.data.synthetic_planes import PlanesStereo
+
+    ds = PlanesStereo(size=3, height=96, width=192, max_disp=64.0, seed=3)
+    a, b = ds[2], PlanesStereo(size=3, height=96, width=192, max_disp=64.0, seed=3)[2]
+    for k in ("left", "right", "disp"):
+        np.testing.assert_array_equal(a[k], b[k])
+    ys, xs = np.mgrid[0:96, 0:192].astype(np.float32)
+    for i in range(3):
+        s = ds[i]
+        l, r, d = s["left"].astype(np.float32), s["right"].astype(np.float32), s["disp"]
+        assert s["valid"].all() and 0 < d.min() and d.max() < 64
+        # the views differ by a gain: compare gain-normalised images on textured pixels
+        l, r = l / l.mean(), r / r.mean()
+        textured = np.abs(cv2.Sobel(l.mean(-1), cv2.CV_32F, 1, 0)) > 0.2
+        errs = []
+        for off in (-1.0, 0.0, 1.0):
+            w = cv2.remap(r, xs - d - off, ys, cv2.INTER_LINEAR)
+            m = ((xs - d - off) > 1) & textured
+            errs.append(np.median(np.abs(l - w).mean(-1)[m]))
+        assert errs[1] < 0.8 * min(errs[0], errs[2]), (i, errs)
+    with pytest.raises(IndexError):
+        ds[3]

@@ -83,3 +83,18 @@ def test_sgbm_on_bundled_middlebury_pair_is_sane():
     # A working matcher gets most of this well-textured scene within 3 px; a broken one
     # (wrong image order, wrong scale) gets almost nothing right.
     assert r["bad_3px"] < 0.2 and r["epe"] < 3.0, r
+
+
+def test_reflect_pad_mirrors_rows_and_unpads_exactly():
+    x = np.arange(5 * 6, dtype=np.float32).reshape(5, 6)
+    p, pad = geometry.pad_to_multiple(x, 8, fill="reflect")
+    assert pad == geometry.Padding(top=3, bottom=0, left=0, right=2)
+    # top rows are rows 3, 2, 1 of x (mirror about row 0, which is not repeated)
+    np.testing.assert_array_equal(p[:3, :6], x[[3, 2, 1]])
+    np.testing.assert_array_equal(p[3:, 6:], x[:, [4, 3]])
+    np.testing.assert_array_equal(geometry.unpad(p, pad), x)
+    # a pad wider than the image falls back to symmetric mirroring
+    q, qpad = geometry.pad_to_multiple(np.ones((2, 3, 3)), 8, fill="reflect")
+    assert q.shape == (8, 8, 3) and geometry.unpad(q, qpad).shape == (2, 3, 3)
+    with pytest.raises(ValueError, match="fill"):
+        geometry.pad_to_multiple(x, 8, fill="wrap")

@@ -55,3 +55,48 @@ def test_stage_configs_follow_the_paper_recipe():
         assert float(lr(b - 1)) == pytest.approx(1e-3) and float(lr(b)) == pytest.approx(1e-4)
         assert c.train.batch_size == 6 and tuple(c.train.crop_size) == (256, 512)
         assert c.model.max_disp == 192
+
+
+def test_smooth_l1_hand_computed():
+    from stereodiff_jax.losses import masked_loss
+
+    gt = jnp.array([[10.0, 10.0, 10.0, 0.0]])
+    pred = jnp.array([[10.5, 12.0, 6.0, 99.0]])  # errors 0.5, 2, -4; the last is invalid
+    valid = gt > 0
+    # 0.5 * 0.25 = 0.125; 2 - 0.5 = 1.5; 4 - 0.5 = 3.5 -> mean 5.125 / 3
+    assert float(masked_loss(pred, gt, valid, "smooth_l1")) == pytest.approx(5.125 / 3)
+    assert float(masked_loss(pred, gt, valid, "mse")) == pytest.approx((0.25 + 4 + 16) / 3)
+    with pytest.raises(ValueError, match="smooth_l1"):
+        masked_loss(pred, gt, valid, "l3")
+
+
+def test_cosine_schedule_with_warmup():
+    from configs import small
+
+    c = small.get_config()
+    lr = training.learning_rate_schedule(c)
+    t = c.train
+    assert float(lr(0)) == 0.0
+    assert float(lr(t.warmup_steps // 2)) == pytest.approx(t.learning_rate / 2, rel=1e-5)
+    assert float(lr(t.warmup_steps)) == pytest.approx(t.learning_rate, rel=1e-6)
+    # half-way through the decay: (1 + cos(pi / 2)) / 2 = 0.5 of the way to the end value
+    mid = t.warmup_steps + (t.num_steps - t.warmup_steps) // 2
+    end = t.learning_rate * t.lr_final_fraction
+    assert float(lr(mid)) == pytest.approx(end + 0.5 * (t.learning_rate - end), rel=1e-3)
+    assert float(lr(t.num_steps)) == pytest.approx(end, rel=1e-5)
+    c.train.warmup_steps = t.num_steps
+    with pytest.raises(ValueError, match="warmup_steps"):
+        training.learning_rate_schedule(c)
+    c.train.lr_schedule = "linear"
+    with pytest.raises(ValueError, match="lr_schedule"):
+        training.learning_rate_schedule(c)
+
+
+def test_ema_update_with_warmed_up_decay():
+    ema = {"w": jnp.array([0.0, 1.0])}
+    params = {"w": jnp.array([10.0, 1.0])}
+    # step 0: d = min(0.999, 1 / 10) = 0.1 -> 0.1 * 0 + 0.9 * 10 = 9
+    np.testing.assert_allclose(training.ema_update(ema, params, 0, 0.999)["w"], [9.0, 1.0])
+    # late: d = decay
+    np.testing.assert_allclose(training.ema_update(ema, params, 10**6, 0.99)["w"], [0.1, 1.0],
+                               rtol=1e-5)

@@ -43,6 +43,8 @@ def batch():
 @pytest.fixture(scope="module")
 def fit(config, batch):
     """40 Adam steps on one fixed pair through a step that may be traced only once."""
+    config = config.copy_and_resolve_references()
+    config.train.num_steps = 40  # the cosine schedule spans the fixture's 40 steps
     settings = training.StepSettings.from_config(config)
     state = training.create_train_state(config, jax.random.PRNGKey(0))
 
@@ -127,7 +129,8 @@ def test_predict_after_fitting_refines_toward_ground_truth(config, fit, batch):
 
 
 @pytest.mark.parametrize("overrides", [{"refine_stride": 2}, {"remat": True},
-                                       {"residual_y0": False, "stop_grad_dini": True}])
+                                       {"residual_y0": False, "stop_grad_dini": True},
+                                       {"norm": "batch", "cond_norm": "none"}])
 def test_option_variants_trace_with_consistent_shapes(config, batch, overrides):
     c = config.copy_and_resolve_references()
     for k, v in overrides.items():
@@ -157,3 +160,68 @@ def test_lax_and_fast_conv_forms_give_the_same_network(config):
         outs[impl] = jax.jit(lambda v, x, m=m: m.apply(v, x, jnp.roll(x, -4, axis=2)).disp_init)(
             variables, x)
     np.testing.assert_allclose(outs["fast"], outs["lax"], atol=2e-3)
+
+
+def _denoiser(config, variables, batch):
+    cfg = model_config(config)
+    model = StereoDiffuer(cfg)
+    left = training.normalize_images(batch["left"])
+    right = training.normalize_images(batch["right"])
+    cond = jax.jit(lambda v: model.apply(v, left, right).condition[-1])(variables)
+
+    @jax.jit
+    def f(y, j, c):
+        return model.apply(variables, y, jnp.full((1,), j, jnp.int32), c,
+                           method=StereoDiffuer.denoise) * (cfg.max_disp / 2)  # px
+
+    gt_n = 2.0 * batch["disp"] / cfg.max_disp - 1.0
+    return f, cond, gt_n
+
+
+def test_refinement_listens_to_y_and_to_the_condition_after_fitting(config, fit, batch):
+    """The failure of issue 7: y and C' did not reach the U-Net's output. After the fixture's
+    40 steps, at j = 0 (where training's y is the target itself) the output must follow y,
+    and at j = 800 (y mostly noise) it must depend on C'."""
+    state, _, _ = fit
+    f, cond, gt_n = _denoiser(config, {"params": state.params, "batch_stats": state.batch_stats},
+                              batch)
+    zeros = jnp.zeros_like(gt_n)
+    moved = float(jnp.mean(jnp.abs(f(gt_n, 0, cond) - f(zeros, 0, cond))))
+    assert moved > SENSITIVITY_Y_PX, moved
+    noise = jax.random.normal(jax.random.PRNGKey(0), gt_n.shape)
+    no_cprime = cond.at[..., :-1].set(0.0)
+    dep = float(jnp.mean(jnp.abs(f(noise, 800, cond) - f(noise, 800, no_cprime))))
+    assert dep > DEPENDENCE_C_PX, dep
+
+
+SENSITIVITY_Y_PX = 0.05
+DEPENDENCE_C_PX = 0.01
+
+
+def _condition_stats(config, left, right):
+    variables = inference.init_variables(config, jax.random.PRNGKey(0))
+    model = StereoDiffuer(model_config(config))
+    out = jax.jit(lambda v: model.apply(v, left, right))(variables)
+    cp = np.asarray(out.condition[-1, ..., :-1]).reshape(-1, out.condition.shape[-1] - 1)
+    return float(np.median(cp.std(0))), float(np.abs(cp).max())
+
+
+@pytest.mark.parametrize("scale_by_n,cond_norm,unit_order", [(False, "layer", True),
+                                                             (True, "none", False)])
+def test_condition_is_unit_order_at_init_on_a_real_pair(config, scale_by_n, cond_norm,
+                                                        unit_order):
+    """C' next to y in [-1, 1]: at initialisation on the real Motorcycle pair (a 128 x 256
+    crop of the half-size images) every channel is O(1) with the defaults, and the old
+    SSB x N setting is caught by the same bounds."""
+    import cv2
+    import skimage.data
+
+    l, r, _ = skimage.data.stereo_motorcycle()
+    crop = lambda a: cv2.resize(a, (a.shape[1] // 2, a.shape[0] // 2))[60:188, 40:296]  # noqa
+    left = training.normalize_images(jnp.asarray(crop(l)[None]))
+    right = training.normalize_images(jnp.asarray(crop(r)[None]))
+    c = config.copy_and_resolve_references()
+    c.model.sap_scale_by_n, c.model.cond_norm = scale_by_n, cond_norm
+    med_std, max_abs = _condition_stats(c, left, right)
+    ok = 0.05 < med_std < 5.0 and max_abs < 30.0
+    assert ok == unit_order, (med_std, max_abs)

@@ -128,3 +128,17 @@ def test_bad_arguments():
         reverse_sample(lambda y, j, c: y, SCHED, (0, 5), y, None, clip_y0=(1.0, -1.0))
     with pytest.raises(ValueError, match="denoise_fn returned shape"):
         reverse_sample(lambda y, j, c: y[:, :1], SCHED, (0, 5), y, None)
+
+
+def test_return_all_gives_every_evaluation_largest_index_first():
+    idx = S.sampling_indices(4)
+    calls = []
+
+    def den(y, j, cond):  # y0_hat = j / 1000 everywhere: each evaluation is identifiable
+        return jnp.broadcast_to((j.astype(jnp.float32) / 1000.0)[:, None], y.shape)
+
+    final, traj = reverse_sample(den, SCHED, idx, jnp.zeros((2, 5)), None, return_all=True)
+    assert traj.shape == (4, 2, 5)
+    np.testing.assert_allclose(traj[:, 0, 0], [0.8, 0.355, 0.088, 0.0], atol=1e-6)
+    np.testing.assert_array_equal(final, traj[-1])
+    np.testing.assert_array_equal(reverse_sample(den, SCHED, idx, jnp.zeros((2, 5)), None), final)

@@ -113,3 +113,68 @@ def test_one_and_two_devices_give_the_same_loss_and_gradients():
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-4 * scale, rtol=1e-4)
     for a, b in zip(jax.tree_util.tree_leaves(s1), jax.tree_util.tree_leaves(s2)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+
+
+def test_shipped_weights_round_trip_and_diagnose(runs, tmp_path):
+    """Inference weights exported from a checkpoint load with restore_variables (same
+    arrays), run evaluate.py --diagnose, and a mismatched file is refused by name."""
+    sys.path.insert(0, REPO)
+    import evaluate
+
+    from stereodiff_jax import weights
+
+    base, _, _ = runs
+    out = tmp_path / "w"
+    weights.main(["--checkpoint", str(base / "full"), "--out", str(out), "--info", "data=smoke"])
+    v_ck, c_ck = restore_variables(str(base / "full"))
+    v_w, c_w = restore_variables(str(out))
+    assert c_w.to_dict() == c_ck.to_dict()
+    for a, b in zip(jax.tree_util.tree_leaves(v_ck), jax.tree_util.tree_leaves(v_w)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    with open(out / "info.json") as f:
+        info = __import__("json").load(f)
+    assert info["step"] == 6 and info["data"] == "smoke" and info["num_parameters"] > 0
+
+    full = evaluate.main(["--checkpoint", str(out), "--dataset", "synthetic", "--max_pairs", "1",
+                          "--steps", "2", "--diagnose", "--num_figures", "0", "--no_sgbm",
+                          "--out", str(tmp_path / "eval")])
+    d = full["synthetic"]["diagnostics"]
+    assert [t["index"] for t in d["trajectory_epe"]] == [800, 0]
+    assert d["trajectory_epe"][-1]["epe"] == pytest.approx(d["epe"]["refined"]["all"], rel=1e-5)
+    assert d["epe"]["refined"]["all"] == pytest.approx(full["synthetic"]["refined"]["epe"],
+                                                       rel=1e-4)
+    for t in d["teacher_forced_epe"] + d["sensitivity_y_px"]:
+        assert np.isfinite(list(t.values())).all()
+    assert (tmp_path / "eval" / "report.md").read_text().count("diagnostics") == 1
+
+    data = dict(np.load(out / "variables.npz"))
+    name = sorted(data)[0]
+    data.pop(name)
+    np.savez(out / "variables.npz", **data)
+    with pytest.raises(ValueError, match="missing"):
+        restore_variables(str(out))
+
+
+def test_learning_curve_script_writes_and_resumes(tmp_path):
+    env = dict(os.environ, JAX_DISABLE_MOST_OPTIMIZATIONS="1", TF_CPP_MIN_LOG_LEVEL="3")
+    cmd = [sys.executable, os.path.join(REPO, "benchmarks", "learning_curve.py"),
+           "--config", f"{REPO}/configs/smoke.py", "--minutes", "5", "--eval_every_minutes", "5",
+           "--workdir", str(tmp_path / "run"), "--out", str(tmp_path / "curve"),
+           "--eval_pairs", "1", "--datasets", "synthetic",
+           "--set", "train.num_steps=3", "--set", "train.checkpoint_every_steps=1"]
+    first = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
+    assert first.returncode == 0, first.stderr[-3000:]
+    import json
+
+    with open(tmp_path / "curve.json") as f:
+        curve = json.load(f)
+    # one record after the first step (the untrained model) and one at the end
+    assert [r["step"] for r in curve["records"]] == [1, 3]
+    rec = curve["records"][-1]["synthetic"]
+    assert rec["initial"]["all_epe"] > 0 and "edge_epe" in rec["refined"]
+    assert curve["sgbm"]["synthetic"]["all_epe"] > 0
+    assert os.path.getsize(tmp_path / "curve.png") > 1000
+    again = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0, again.stderr[-3000:]
+    with open(tmp_path / "curve.json") as f:
+        assert [r["step"] for r in json.load(f)["records"]] == [1, 3]

@@ -50,8 +50,9 @@ def _shape_mask(rng: np.random.Generator, h: int, w: int) -> tuple[np.ndarray, t
     return mask.astype(bool), (cx, cy)
 
 
-def render_scene(seed: int, height: int, width: int, max_disp: float, num_objects: int = 4):
-    """Renders one scene.
+def render_scene(seed: int, height: int, width: int, max_disp: float, num_objects: int = 4,
+                 object_range: tuple = (0.45, 0.95)):
+    """Renders one scene; foreground disparities are drawn from `object_range` x max_disp.
 
     Returns:
       dict(left uint8 [H, W, 3], right uint8 [H, W, 3], disp float32 [H, W] (left view,
@@ -81,7 +82,7 @@ def render_scene(seed: int, height: int, width: int, max_disp: float, num_object
                       borderMode=cv2.BORDER_REFLECT)
 
     # Foreground objects, far to near (increasing disparity), painted into both views.
-    ds = np.sort(rng.uniform(0.45 * max_disp, 0.95 * max_disp, num_objects))
+    ds = np.sort(rng.uniform(object_range[0] * max_disp, object_range[1] * max_disp, num_objects))
     for d in ds:
         mask_l, _ = _shape_mask(rng, H, W)
         otex = _texture(rng, H, W + margin)
@@ -113,8 +114,13 @@ class SyntheticStereo:
     Attributes:
       size: number of pairs.
       height, width: image size.
-      max_disp: the model's D; disparities stay below 0.95 D.
+      max_disp: the model's D; disparities stay below object_range[1] x D.
       seed: dataset seed; pair i uses seed * 1_000_003 + i.
+      object_range: foreground disparities as fractions of D (background: 0.05-0.45 D).
+      scale_range: pair i is rendered at (height, width) x s with s drawn per pair from this
+        range (the loader crops it to the training size), so the network sees the same
+        scene family at several zooms: objects, slants and occlusion widths at other sizes
+        relative to the crop.
     """
 
     size: int = 1000
@@ -123,6 +129,8 @@ class SyntheticStereo:
     max_disp: float = 64.0
     seed: int = 0
     num_objects: int = 4
+    object_range: tuple = (0.45, 0.95)
+    scale_range: tuple = (1.0, 1.0)
 
     def __len__(self) -> int:
         return self.size
@@ -130,7 +138,13 @@ class SyntheticStereo:
     def __getitem__(self, i: int) -> dict:
         if not 0 <= int(i) < self.size:
             raise IndexError(f"synthetic pair {i} outside [0, {self.size})")
-        s = render_scene(self.seed * 1_000_003 + int(i), self.height, self.width, self.max_disp,
-                         self.num_objects)
+        seed = self.seed * 1_000_003 + int(i)
+        h, w = self.height, self.width
+        lo, hi = (float(v) for v in self.scale_range)
+        if hi > lo:
+            sc = float(np.random.default_rng([seed, 17]).uniform(lo, hi))
+            h, w = int(round(h * sc)), int(round(w * sc))
+        s = render_scene(seed, h, w, self.max_disp, self.num_objects,
+                         tuple(float(v) for v in self.object_range))
         s["id"] = f"synthetic_{self.seed}_{int(i):06d}"
         return s

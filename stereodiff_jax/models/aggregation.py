@@ -11,7 +11,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from stereodiff_jax.models.layers import Conv3D, ConvBN3D, batch_norm
+from stereodiff_jax.models.layers import Conv3D, ConvBN3D, Norm
 
 
 class Hourglass(nn.Module):
@@ -19,20 +19,22 @@ class Hourglass(nn.Module):
 
     channels: int
     impl: str = "auto"
+    norm: str = "batch"
 
     @nn.compact
     def __call__(self, x, train: bool):
         c = self.channels
-        a = ConvBN3D(2 * c, 3, 2, impl=self.impl, name="conv1")(x, train)
-        b = ConvBN3D(2 * c, 3, 1, impl=self.impl, name="conv2")(a, train)
-        d = ConvBN3D(4 * c, 3, 2, impl=self.impl, name="conv3")(b, train)
-        e = ConvBN3D(4 * c, 3, 1, impl=self.impl, name="conv4")(d, train)
+        n = self.norm
+        a = ConvBN3D(2 * c, 3, 2, impl=self.impl, norm=n, name="conv1")(x, train)
+        b = ConvBN3D(2 * c, 3, 1, impl=self.impl, norm=n, name="conv2")(a, train)
+        d = ConvBN3D(4 * c, 3, 2, impl=self.impl, norm=n, name="conv3")(b, train)
+        e = ConvBN3D(4 * c, 3, 1, impl=self.impl, norm=n, name="conv4")(d, train)
         up1 = Conv3D(2 * c, 3, 2, transpose=True, impl=self.impl, name="conv5")(e)
-        f = nn.relu(batch_norm(train, "conv5_bn")(up1)
-                    + ConvBN3D(2 * c, 1, relu=False, name="redir2")(b, train))
+        f = nn.relu(Norm(n, name="conv5_norm")(up1, train)
+                    + ConvBN3D(2 * c, 1, relu=False, norm=n, name="redir2")(b, train))
         up2 = Conv3D(c, 3, 2, transpose=True, impl=self.impl, name="conv6")(f)
-        return nn.relu(batch_norm(train, "conv6_bn")(up2)
-                       + ConvBN3D(c, 1, relu=False, name="redir1")(x, train))
+        return nn.relu(Norm(n, name="conv6_norm")(up2, train)
+                       + ConvBN3D(c, 1, relu=False, norm=n, name="redir1")(x, train))
 
 
 class Gamma(nn.Module):
@@ -41,17 +43,19 @@ class Gamma(nn.Module):
     channels: int = 32
     impl: str = "auto"
     remat: bool = False
+    norm: str = "batch"
 
     @nn.compact
     def __call__(self, vol, train: bool):
         c = self.channels
-        x = ConvBN3D(c, impl=self.impl, name="pre0_0")(vol, train)
-        x = ConvBN3D(c, impl=self.impl, name="pre0_1")(x, train)
-        y = ConvBN3D(c, impl=self.impl, name="pre1_0")(x, train)
-        x = x + ConvBN3D(c, relu=False, impl=self.impl, name="pre1_1")(y, train)
+        n = self.norm
+        x = ConvBN3D(c, impl=self.impl, norm=n, name="pre0_0")(vol, train)
+        x = ConvBN3D(c, impl=self.impl, norm=n, name="pre0_1")(x, train)
+        y = ConvBN3D(c, impl=self.impl, norm=n, name="pre1_0")(x, train)
+        x = x + ConvBN3D(c, relu=False, impl=self.impl, norm=n, name="pre1_1")(y, train)
         hg_cls = nn.remat(Hourglass, static_argnums=(2,)) if self.remat else Hourglass
-        feat = hg_cls(c, self.impl, name="hourglass")(x, train)
-        h = ConvBN3D(c, impl=self.impl, name="head0")(feat, train)
+        feat = hg_cls(c, self.impl, n, name="hourglass")(x, train)
+        h = ConvBN3D(c, impl=self.impl, norm=n, name="head0")(feat, train)
         cost = Conv3D(1, 3, impl=self.impl, name="head1")(h)[..., 0]
         return feat, cost
 

@@ -23,23 +23,26 @@ class FeatureExtractor(nn.Module):
     blocks: Sequence[int] = (3, 16, 3, 3)
     concat_channels: int = 12
     concat_hidden: int = 128
+    norm: str = "batch"
 
     @nn.compact
     def __call__(self, x, train: bool):
         s = self.stem_channels
-        x = ConvBN2D(s, 3, 2, name="stem0")(x, train)
-        x = ConvBN2D(s, 3, 1, name="stem1")(x, train)
-        x = ConvBN2D(s, 3, 1, name="stem2")(x, train)
+        n = self.norm
+        x = ConvBN2D(s, 3, 2, norm=n, name="stem0")(x, train)
+        x = ConvBN2D(s, 3, 1, norm=n, name="stem1")(x, train)
+        x = ConvBN2D(s, 3, 1, norm=n, name="stem2")(x, train)
         outs = []
         strides = (1, 2, 1, 1)
         dilations = (1, 1, 1, 2)
         for li, (ch, nb, st, dil) in enumerate(zip(self.channels, self.blocks, strides, dilations)):
             for bi in range(nb):
-                x = BasicBlock(ch, st if bi == 0 else 1, dil, name=f"layer{li + 1}_{bi}")(x, train)
+                x = BasicBlock(ch, st if bi == 0 else 1, dil, n,
+                               name=f"layer{li + 1}_{bi}")(x, train)
             outs.append(x)
         l2, l3, l4 = outs[1], outs[2], outs[3]
         g = jnp.concatenate([l2, l3, l4], axis=-1)
-        c = ConvBN2D(self.concat_hidden, 3, 1, name="concat0")(g, train)
+        c = ConvBN2D(self.concat_hidden, 3, 1, norm=n, name="concat0")(g, train)
         c = nn.Conv(self.concat_channels, (1, 1), use_bias=False, kernel_init=he_fan_out,
                     name="concat1")(c)
         return g, c, l4

@@ -270,6 +270,36 @@ def batch_norm(train: bool, name: str | None = None) -> nn.BatchNorm:
     return nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=1e-5, name=name)
 
 
+NORMS = ("batch", "group")
+
+
+def group_count(channels: int) -> int:
+    """GroupNorm groups for a width: up to 8, each group at least 4 channels wide."""
+    for g in (8, 4, 2):
+        if channels % g == 0 and channels // g >= 4:
+            return g
+    return 1
+
+
+class Norm(nn.Module):
+    """The stereo part's normalisation: "batch" (GwcNet's, the paper's default) or "group".
+
+    GroupNorm is for tiny batches (the CPU recipe's batch 2): its statistics are the same in
+    training and evaluation, where BatchNorm's running averages of a 16-value bottleneck
+    are not. Parameters are named like BatchNorm's (scale, bias) under the same module name.
+    """
+
+    kind: str = "batch"
+
+    @nn.compact
+    def __call__(self, x, train: bool):
+        if self.kind == "batch":
+            return batch_norm(train, "bn")(x)
+        if self.kind == "group":
+            return nn.GroupNorm(group_count(x.shape[-1]), epsilon=1e-5, name="gn")(x)
+        raise ValueError(f"model.norm must be one of {NORMS}, got {self.kind!r}")
+
+
 class ConvBN3D(nn.Module):
     """Conv3D without bias, BatchNorm, optional ReLU."""
 
@@ -279,12 +309,13 @@ class ConvBN3D(nn.Module):
     transpose: bool = False
     relu: bool = True
     impl: str = "auto"
+    norm: str = "batch"
 
     @nn.compact
     def __call__(self, x, train: bool):
         x = Conv3D(self.features, self.kernel_size, self.strides, self.transpose, impl=self.impl,
                    name="conv")(x)
-        x = batch_norm(train, "bn")(x)
+        x = Norm(self.norm, name="norm")(x, train)
         return nn.relu(x) if self.relu else x
 
 
@@ -296,6 +327,7 @@ class ConvBN2D(nn.Module):
     strides: int = 1
     dilation: int = 1
     relu: bool = True
+    norm: str = "batch"
 
     @nn.compact
     def __call__(self, x, train: bool):
@@ -303,7 +335,7 @@ class ConvBN2D(nn.Module):
         x = nn.Conv(self.features, (self.kernel_size,) * 2, strides=self.strides,
                     padding=((pad, pad), (pad, pad)), kernel_dilation=self.dilation,
                     use_bias=False, kernel_init=he_fan_out, name="conv")(x)
-        x = batch_norm(train, "bn")(x)
+        x = Norm(self.norm, name="norm")(x, train)
         return nn.relu(x) if self.relu else x
 
 
@@ -313,12 +345,16 @@ class BasicBlock(nn.Module):
     features: int
     strides: int = 1
     dilation: int = 1
+    norm: str = "batch"
 
     @nn.compact
     def __call__(self, x, train: bool):
-        y = ConvBN2D(self.features, 3, self.strides, self.dilation, relu=True, name="conv1")(x, train)
-        y = ConvBN2D(self.features, 3, 1, self.dilation, relu=False, name="conv2")(y, train)
+        n = self.norm
+        y = ConvBN2D(self.features, 3, self.strides, self.dilation, relu=True, norm=n,
+                     name="conv1")(x, train)
+        y = ConvBN2D(self.features, 3, 1, self.dilation, relu=False, norm=n, name="conv2")(y, train)
         if self.strides != 1 or x.shape[-1] != self.features:
-            x = ConvBN2D(self.features, 1, self.strides, relu=False, name="downsample")(x, train)
+            x = ConvBN2D(self.features, 1, self.strides, relu=False, norm=n,
+                         name="downsample")(x, train)
         return x + y
 

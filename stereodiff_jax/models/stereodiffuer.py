@@ -53,13 +53,16 @@ class ModelConfig:
     num_groups: int = 40
     gamma_channels: int = 32
     sap_input: str = "l4"  # "l4" (layer4, 128 ch) or "gwc" (the 320-ch concatenation)
-    sap_scale_by_n: bool = True
+    sap_scale_by_n: bool = False
     use_ssb: bool = True
     use_csb: bool = True
     key_dim: int = 32
     num_heads: int = 4
     cond_channels: int = 32
     attention_residual: bool = True
+    cond_norm: str = "layer"
+    cond_image: bool = False
+    norm: str = "batch"
     unet_base: int = 32
     unet_mults: tuple = (1, 2, 4, 8)
     unet_res_blocks: int = 2
@@ -82,6 +85,10 @@ class ModelConfig:
             raise ValueError(f"refine_stride must be 1, 2 or 4, got {self.refine_stride}")
         if self.conv3d_impl not in ("auto", "fast", "lax"):
             raise ValueError(f"conv3d_impl must be 'auto', 'fast' or 'lax', got {self.conv3d_impl!r}")
+        if self.cond_norm not in ("none", "layer"):
+            raise ValueError(f"cond_norm must be 'none' or 'layer', got {self.cond_norm!r}")
+        if self.norm not in ("batch", "group"):
+            raise ValueError(f"norm must be 'batch' or 'group', got {self.norm!r}")
         if self.sap_input not in ("l4", "gwc"):
             raise ValueError(f"sap_input must be 'l4' or 'gwc', got {self.sap_input!r}")
         gwc = self.channels[1] + self.channels[2] + self.channels[3]
@@ -110,7 +117,7 @@ class StereoOutputs:
 
     disp_init: jax.Array  # [K=3, B, H, W] initial disparities, full-res pixels, k=0 coarsest
     confidence: tuple  # K arrays [B, H/2^(s+1), W/2^(s+1)]: peak probability per scale
-    condition: jax.Array  # [K, B, H/r, W/r, cond_channels + 1]: Cat(C'^k, norm(D_ini^k))
+    condition: jax.Array  # [K, B, H/r, W/r, cond_channels (+ 3) + 1]: Cat(C'^k, [left], norm(D_ini^k))
     saliency: jax.Array  # [B, H/4, W/4, sap_channels]: the SAP map S of the left image
 
 
@@ -120,12 +127,16 @@ class StereoDiffuer(nn.Module):
     def setup(self):
         c = self.cfg
         self.features = FeatureExtractor(c.stem_channels, c.channels, c.blocks,
-                                         c.concat_channels, c.concat_hidden)
-        self.gammas = [Gamma(c.gamma_channels, c.conv3d_impl, c.remat, name=f"gamma{k}")
+                                         c.concat_channels, c.concat_hidden, c.norm)
+        self.gammas = [Gamma(c.gamma_channels, c.conv3d_impl, c.remat, c.norm, name=f"gamma{k}")
                        for k in range(NUM_SCALES)]
         self.sap = SAP(c.sap_channels, c.sap_scale_by_n, c.use_ssb, c.use_csb)
         self.cross_attention = ConfidenceCrossAttention(c.key_dim, c.num_heads, c.cond_channels,
                                                         c.attention_residual)
+        # C' has no prescribed scale in the paper; its raw magnitude follows S, which grows
+        # with training (hundreds to thousands when SSB's output was multiplied by N) and then
+        # drowns y after the U-Net's stem. A per-pixel LayerNorm keeps every channel O(1).
+        self.cond_layer_norm = nn.LayerNorm(name="cond_norm") if c.cond_norm == "layer" else None
         self.unet = ConditionalUNet(c.unet_base, c.unet_mults, c.unet_res_blocks, c.unet_groups,
                                     c.time_dim, c.time_hidden, c.remat)
 
@@ -165,12 +176,20 @@ class StereoDiffuer(nn.Module):
         conf_q = jnp.concatenate([resize_map(p, h4, w4) for p in conf], axis=0)
         s_rep = jnp.concatenate([s] * NUM_SCALES, axis=0)
         cprime = self.cross_attention(s_rep, conf_q)  # [K B, h4, w4, cond]
+        if self.cond_layer_norm is not None:
+            cprime = self.cond_layer_norm(cprime)
         hr, wr = H // c.refine_stride, W // c.refine_stride
         cprime = resize_map(cprime, hr, wr).reshape(NUM_SCALES, B, hr, wr, -1)
         dini = jax.lax.stop_gradient(disp_init) if c.stop_grad_dini else disp_init
         dnorm = normalize_disparity(dini, c.max_disp).reshape(NUM_SCALES * B, H, W)
         dnorm = resize_map(dnorm, hr, wr).reshape(NUM_SCALES, B, hr, wr, 1)
-        condition = jnp.concatenate([cprime, dnorm], axis=-1)
+        parts = [cprime]
+        if c.cond_image:
+            # Ours, off in the paper's config: the left image at the U-Net's resolution in the
+            # condition, the only full-resolution cue of where edges are (C' is H/4 upsampled).
+            img = resize_map(left, hr, wr)
+            parts.append(jnp.broadcast_to(img[None], (NUM_SCALES,) + img.shape))
+        condition = jnp.concatenate(parts + [dnorm], axis=-1)  # norm(D_ini) stays last
         return StereoOutputs(disp_init=disp_init, confidence=tuple(conf), condition=condition,
                              saliency=s)
 
@@ -225,7 +244,7 @@ def count_params(tree) -> int:
 COMPONENTS = {
     "backbone": ("features",),
     "regularization": tuple(f"gamma{k}" for k in range(NUM_SCALES)),
-    "sap_attention": ("sap", "cross_attention"),
+    "sap_attention": ("sap", "cross_attention", "cond_norm"),
     "unet": ("unet",),
 }
 
