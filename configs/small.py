@@ -38,6 +38,10 @@ def get_config():
     c.diffusion.start = "dini"
     # Half of the training examples draw j from the sampler's own indices (800, 355, 88, 0).
     c.diffusion.train_sampler_index_fraction = 0.5
+    # ... and see the input the sampler gives at that index (its start, or one emulated reverse
+    # step from its own estimate) instead of the noised target: the 4-step chain degraded at
+    # every step without it (issue 7: 1.99 -> 2.01 -> 2.33 -> 2.57 px from index 800 to 0).
+    c.diffusion.train_sampler_inputs = True
     # The CPU recipe (issue 7); the paper leaves all of these open. GroupNorm: batch 2 gives
     # BatchNorm 16 values per channel at the hourglass bottleneck and running averages that
     # do not match training's batch statistics.

@@ -1,7 +1,7 @@
 """The longer CPU recipe behind the shipped weights (weights/small_synthetic): configs/small.py
-trained for 2,000 steps (about 70 minutes on 2 CPU cores) instead of the demo's 480.
+trained for 1,100 steps (about 45 minutes on 2 CPU cores) instead of the demo's 480.
 
-    python benchmarks/learning_curve.py --config configs/small_long.py --minutes 90 \
+    python benchmarks/learning_curve.py --config configs/small_long.py --minutes 48 \
         --workdir runs/curve_long --out benchmarks/results/learning_curve_small_long
 """
 
@@ -12,8 +12,8 @@ def get_config():
     c = small.get_config()
     c.name = "small_long"
     t = c.train
-    t.num_steps = 2000
-    t.steps_per_epoch = 2000
+    t.num_steps = 1100
+    t.steps_per_epoch = 1100
     t.warmup_steps = 60
     t.ema_decay = 0.998
     t.checkpoint_every_steps = 100

@@ -59,6 +59,9 @@ class StepSettings:
     ema_decay: float = 0.0
     sampler_indices: tuple = ()
     sampler_index_fraction: float = 0.0
+    sampler_inputs: bool = False
+    start: str = "noise"
+    clip_y0: bool = True
 
     @classmethod
     def from_config(cls, config: ml_collections.ConfigDict) -> "StepSettings":
@@ -88,7 +91,9 @@ class StepSettings:
                    refine_loss=str(t.get("refine_loss", "mse")),
                    ema_decay=decay,
                    sampler_indices=tuple(int(j) for j in sampler_idx),
-                   sampler_index_fraction=frac)
+                   sampler_index_fraction=frac,
+                   sampler_inputs=bool(d.get("train_sampler_inputs", False)),
+                   start=str(d.start), clip_y0=bool(d.clip_y0))
 
 
 LOSSES = ("mse", "smooth_l1")
@@ -148,6 +153,40 @@ def normalize_images(x: jax.Array) -> jax.Array:
     return x.astype(jnp.float32) / 127.5 - 1.0
 
 
+def _sampler_input(model, variables, schedule, settings, y0, cond, idx, pos, eps):
+    """The input the sampler itself gives the U-Net at idx[pos] (ours; exposure bias).
+
+    Training's y^[j] = q_sample(y0, j, eps) holds the exact target; the sampler's holds its
+    own previous estimate. At the top index the input is the sampler's start (pure noise,
+    or norm(D_ini) noised when diffusion.start = "dini"). Below it, one reverse step is
+    emulated: from the next larger index j' (its start state if j' is the top, else
+    q_sample(y0, j', eps)) the U-Net's own y0_hat(j') (no gradient) and implied noise give
+    y^[j] = sqrt(abar_j) y0_hat + sqrt(1 - abar_j) eps_hat, as `sampler.reverse_sample` moves.
+    """
+    n = idx.shape[0]
+    top = idx[n - 1]
+    kb = y0.shape[0]
+    if settings.start == "dini":
+        start = sched_lib.q_sample(schedule, jax.lax.stop_gradient(cond[..., -1]),
+                                   jnp.full((kb,), top, jnp.int32), eps)
+    else:
+        start = eps
+    j_prev = idx[jnp.minimum(pos + 1, n - 1)]
+    y_prev = jnp.where((j_prev == top)[:, None, None], start,
+                       sched_lib.q_sample(schedule, y0, j_prev, eps))
+    y0_prev = jax.lax.stop_gradient(model.apply(
+        jax.lax.stop_gradient(variables), y_prev, j_prev, jax.lax.stop_gradient(cond),
+        method=StereoDiffuer.denoise))
+    if settings.clip_y0:
+        y0_prev = jnp.clip(y0_prev, -1.0, 1.0)
+    a = lambda t: schedule.sqrt_alpha_bar[t][:, None, None]  # noqa: E731
+    b = lambda t: schedule.sqrt_one_minus_alpha_bar[t][:, None, None]  # noqa: E731
+    eps_hat = (y_prev - a(j_prev) * y0_prev) / b(j_prev)
+    j = idx[pos]
+    stepped = a(j) * y0_prev + b(j) * eps_hat
+    return jnp.where((pos == n - 1)[:, None, None], start, stepped)
+
+
 def compute_loss(params, batch_stats, batch, key, settings: StepSettings, train: bool = True):
     """Forward pass and loss; returns (loss, (metrics, new_batch_stats))."""
     cfg = settings.model
@@ -179,14 +218,20 @@ def compute_loss(params, batch_stats, batch, key, settings: StepSettings, train:
     schedule = sched_lib.cosine_schedule(settings.num_timesteps, settings.cosine_s)
     kj, ke, ks_, ku = jax.random.split(key, 4)
     j = jax.random.randint(kj, (kb,), 0, settings.num_timesteps, dtype=jnp.int32)
+    eps = jax.random.normal(ke, y0.shape, y0.dtype)
+    y_j = sched_lib.q_sample(schedule, y0, j, eps)
     if settings.sampler_index_fraction > 0:
         # With this probability an example's index is one the sampler visits (ours; the
         # paper draws j uniformly): more of a short budget goes to the states inference sees.
-        idx = jnp.asarray(settings.sampler_indices, jnp.int32)
-        j_s = idx[jax.random.randint(ks_, (kb,), 0, idx.shape[0])]
-        j = jnp.where(jax.random.uniform(ku, (kb,)) < settings.sampler_index_fraction, j_s, j)
-    eps = jax.random.normal(ke, y0.shape, y0.dtype)
-    y_j = sched_lib.q_sample(schedule, y0, j, eps)
+        idx = jnp.asarray(settings.sampler_indices, jnp.int32)  # ascending
+        pos = jax.random.randint(ks_, (kb,), 0, idx.shape[0])
+        on_path = jax.random.uniform(ku, (kb,)) < settings.sampler_index_fraction
+        j = jnp.where(on_path, idx[pos], j)
+        y_j = jnp.where(on_path[:, None, None], sched_lib.q_sample(schedule, y0, j, eps), y_j)
+        if settings.sampler_inputs:
+            y_j = jnp.where(on_path[:, None, None],
+                            _sampler_input(model, variables, schedule, settings, y0, cond, idx,
+                                           pos, eps), y_j)
     y0_hat = model.apply(variables, y_j, j, cond, method=StereoDiffuer.denoise)
     d_ref = denormalize_disparity(resize_map(y0_hat, H, W), cfg.max_disp).reshape(len(ks), B, H, W)
 

@@ -296,7 +296,9 @@ class Norm(nn.Module):
         if self.kind == "batch":
             return batch_norm(train, "bn")(x)
         if self.kind == "group":
-            return nn.GroupNorm(group_count(x.shape[-1]), epsilon=1e-5, name="gn")(x)
+            # two-pass variance: E[x^2] - E[x]^2 loses the digits a 1-vs-2-device check needs
+            return nn.GroupNorm(group_count(x.shape[-1]), epsilon=1e-5, use_fast_variance=False,
+                                name="gn")(x)
         raise ValueError(f"model.norm must be one of {NORMS}, got {self.kind!r}")
 
 
