@@ -42,16 +42,11 @@ class _Cropped:
 
 
 def _epe(variables, config, source, *, steps=None, with_sgbm=False, pad_fill=None):
-    from stereodiff_jax import evaluation, inference
+    from stereodiff_jax import evaluation
 
-    old = inference.PAD_FILL
-    if pad_fill is not None:
-        inference.PAD_FILL = pad_fill
-    try:
-        rep = evaluation.evaluate_source(variables, config, source, name="synthetic",
-                                         num_steps=steps, with_sgbm=with_sgbm, num_figures=0)
-    finally:
-        inference.PAD_FILL = old
+    rep = evaluation.evaluate_source(variables, config, source, name="synthetic",
+                                     num_steps=steps, with_sgbm=with_sgbm, num_figures=0,
+                                     pad_fill=pad_fill)
     return {m: v["epe"] for m, v in evaluation.headline(rep).items()}
 
 

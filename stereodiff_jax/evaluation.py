@@ -60,7 +60,8 @@ def figure(sample: dict, pred: inference.Prediction, sgbm: Optional[np.ndarray],
 def evaluate_source(variables, config, source, *, name: str, num_steps: Optional[int] = None,
                     max_pairs: Optional[int] = None, out_dir: Optional[str] = None,
                     num_figures: int = 4, with_sgbm: bool = True,
-                    runtime_steps: Sequence[int] = (), key=None) -> dict:
+                    runtime_steps: Sequence[int] = (), key=None,
+                    pad_fill: Optional[str] = None) -> dict:
     """Scores `source` and returns {"methods": {method: summary}, "runtime_s", "num_pairs"}.
 
     Each summary is `ErrorAccumulator.summary()`: pooled and image_mean, per region.
@@ -80,7 +81,7 @@ def evaluate_source(variables, config, source, *, name: str, num_steps: Optional
     for i in range(n):
         s = source[i]
         pred = inference.predict(variables, s["left"], s["right"], config=config,
-                                 num_steps=steps, key=key)
+                                 num_steps=steps, key=key, pad_fill=pad_fill)
         sg = baselines.sgbm(s["left"], s["right"], max_disp=int(D)) if with_sgbm else None
         if "disp" in s:
             m = _masks(s, D, bounded)
