@@ -123,8 +123,8 @@ def main(argv=None) -> dict:
 
     logging.set_verbosity(logging.WARNING)
     from stereodiff_jax.config_utils import load_config
-    from stereodiff_jax.training import inference_variables
-    from stereodiff_jax.trainer import train
+    from stereodiff_jax.train_step import inference_variables
+    from stereodiff_jax.train_loop import train
 
     config = load_config(args.config)
     for item in args.set:

@@ -33,7 +33,8 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from stereodiff_jax import inference, training  # noqa: E402
+from stereodiff_jax import inference  # noqa: E402
+from stereodiff_jax import train_step as step_lib  # noqa: E402
 from stereodiff_jax.config_utils import load_config, model_config  # noqa: E402
 from stereodiff_jax.losses import stereodiffuer_loss, training_valid_mask  # noqa: E402
 from stereodiff_jax.models.stereodiffuer import (  # noqa: E402
@@ -173,7 +174,7 @@ def main(argv=None):
 
     if "inference" not in skip:
         table = {}
-        key = jax.random.PRNGKey(0)
+        key = inference.sample_keys(jax.random.PRNGKey(0), 1)
         for n in [int(s) for s in args.steps.split(",") if s]:
             settings = inference.SamplerSettings.from_config(config, n)
             fn = jax.jit(lambda v, l, r, k, s=settings: inference.predict_padded(v, l, r, k, settings=s))
@@ -192,15 +193,15 @@ def main(argv=None):
         for remat in (False, True):
             c2 = config.copy_and_resolve_references()
             c2.model.remat = remat
-            settings = training.StepSettings.from_config(c2)
+            settings = step_lib.StepSettings.from_config(c2)
             abstract_state = jax.eval_shape(
-                lambda k: training.create_train_state(c2, k), jax.random.PRNGKey(0))
+                lambda k: step_lib.create_train_state(c2, k), jax.random.PRNGKey(0))
             batch = {"left": jax.ShapeDtypeStruct((tb, th, tw, 3), jnp.uint8),
                      "right": jax.ShapeDtypeStruct((tb, th, tw, 3), jnp.uint8),
                      "disp": jax.ShapeDtypeStruct((tb, th, tw), jnp.float32),
                      "valid": jax.ShapeDtypeStruct((tb, th, tw), jnp.bool_)}
             t = time.perf_counter()
-            compiled = training.jit_train_step(settings).lower(
+            compiled = step_lib.jit_train_step(settings).lower(
                 abstract_state, batch, jax.ShapeDtypeStruct((2,), jnp.uint32)).compile()
             ma = compiled.memory_analysis()
             # What remat changes, independent of the backend's buffer assignment: the
@@ -208,7 +209,7 @@ def main(argv=None):
             # does not shrink under remat, see README).
             residuals = jax.eval_shape(
                 lambda p, bs, b, s=settings: jax.vjp(
-                    lambda q: training.compute_loss(q, bs, b, jax.random.PRNGKey(0), s)[0],
+                    lambda q: step_lib.compute_loss(q, bs, b, jax.random.PRNGKey(0), s)[0],
                     p)[1],
                 abstract_state.params, abstract_state.batch_stats, batch)
             res_bytes = sum(int(np.prod(l.shape)) * l.dtype.itemsize

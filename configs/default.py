@@ -61,7 +61,7 @@ def get_config() -> ml_collections.ConfigDict:
     d.clip_y0 = True  # clip y0_hat to [-1, 1] at inference, noise recomputed from it
     d.train_refine_scales = (0, 1, 2)  # scales whose D_ini is refined in training (0=coarsest)
     d.train_sampler_index_fraction = 0.0  # ours: share of examples whose j is a sampler index
-    d.train_sampler_inputs = False  # ours: those examples get the sampler's own input (see training.py)
+    d.train_sampler_inputs = False  # ours: those examples get the sampler's own input (see train_step.py)
     d.eval_seed = 0  # fixed PRNG seed of the start noise at evaluation
 
     t = c.train = ml_collections.ConfigDict()

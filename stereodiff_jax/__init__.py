@@ -4,7 +4,8 @@ Modules (imports point downwards only):
   schedule, sampler, metrics, geometry   the math, knowing nothing about models or data
   data/                                  file formats, datasets, pipelines (NumPy only)
   models/                                Flax Linen modules
-  losses, training, inference            compose the model with the math
+  losses, train_step, inference          compose the model with the math
+  train_loop, evaluation, cli/           the training loop, scoring, command-line tools
   checkpoint, viz, baselines             utilities
 """
 

@@ -1,8 +1,10 @@
-"""Orbax checkpoints: train state + resolved config (JSON) + data-iterator state.
+"""Orbax checkpoints: train state + resolved config (JSON) + data-iterator states.
 
 Layout: <dir>/<step>/{state/, config/, data/, ...}, written by orbax to a temporary folder
-and renamed when complete, so a crash mid-save leaves the previous checkpoint intact (an
-unfinished `*.orbax-checkpoint-tmp` folder is ignored on restart).
+and renamed when complete, so a crash mid-save leaves the previous checkpoint intact; the
+unfinished `*.orbax-checkpoint-tmp*` folders of an interrupted save are removed when a
+writing `Checkpointer` opens the folder. `data` holds one iterator state per process
+(grain's state names the process's shard), gathered to every process before the save.
 
 A checkpoint is refused, with the differing fields named, when its `model` or `diffusion`
 section differs from the config it is loaded with.
@@ -12,10 +14,12 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from typing import Any, Optional
 
 import jax
 import ml_collections
+import numpy as np
 import orbax.checkpoint as ocp
 
 COMPATIBILITY_SECTIONS = ("model", "diffusion")
@@ -27,6 +31,34 @@ RUNTIME_FIELDS = {("model", "conv3d_impl"), ("model", "remat"), ("diffusion", "n
 
 class ConfigMismatchError(ValueError):
     """The checkpoint was written with another architecture or schedule."""
+
+
+class CheckpointReadError(RuntimeError):
+    """A checkpoint step exists but cannot be read (empty, truncated or corrupt files)."""
+
+
+class CheckpointSaveError(RuntimeError):
+    """Writing a checkpoint failed (read-only or full disk, ...)."""
+
+
+def _first_line(e: BaseException, limit: int = 200) -> str:
+    lines = str(e).strip().splitlines()
+    return (lines[0][:limit] if lines else "") or type(e).__name__
+
+
+def _allgather_strings(text: str) -> list[str]:
+    """Every process's `text`, in process order (a collective: all processes must call it)."""
+    if jax.process_count() == 1:
+        return [text]
+    from jax.experimental import multihost_utils
+
+    raw = np.frombuffer(text.encode(), np.uint8)
+    lengths = np.asarray(multihost_utils.process_allgather(np.array([raw.size], np.int32)))
+    width = int(lengths.max())
+    padded = np.zeros((width,), np.uint8)
+    padded[:raw.size] = raw
+    rows = np.asarray(multihost_utils.process_allgather(padded)).reshape(len(lengths), width)
+    return [bytes(rows[i, :int(n)]).decode() for i, n in enumerate(lengths.reshape(-1))]
 
 
 def _normalise(v):
@@ -59,14 +91,19 @@ def check_compatible(saved: dict, current: dict, where: str) -> None:
 class Checkpointer:
     """A thin wrapper of `ocp.CheckpointManager` for (state, config, data-iterator state)."""
 
-    def __init__(self, directory: str, *, max_to_keep: int = 3, async_save: bool = True):
+    def __init__(self, directory: str, *, max_to_keep: int = 3, async_save: bool = True,
+                 read_only: bool = False):
         self.directory = os.path.abspath(directory)
         self.manager = ocp.CheckpointManager(
             self.directory,
-            options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True,
-                                                 enable_async_checkpointing=async_save),
+            options=ocp.CheckpointManagerOptions(
+                max_to_keep=max_to_keep, create=not read_only, read_only=read_only,
+                enable_async_checkpointing=async_save,
+                # leftovers of a save that was killed (they would otherwise stay forever)
+                cleanup_tmp_directories=not read_only),
             item_names=("state", "config", "data"),
         )
+        self._pending = None  # the step of the save in flight (its errors surface later)
 
     def latest_step(self) -> Optional[int]:
         return self.manager.latest_step()
@@ -76,43 +113,103 @@ class Checkpointer:
 
     def save(self, step: int, state: Any, config: ml_collections.ConfigDict,
              data_state: Optional[bytes] = None) -> None:
-        data = {"iterator": data_state.decode() if isinstance(data_state, bytes) else data_state}
-        self.manager.save(int(step), args=ocp.args.Composite(
-            state=ocp.args.StandardSave(state),
-            config=ocp.args.JsonSave(_normalise(config.to_dict())),
-            data=ocp.args.JsonSave(data)))
+        """Starts an (async) save; every process calls it. A failure to write raises
+        `CheckpointSaveError` here or at the next `save` / `wait`."""
+        text = data_state.decode() if isinstance(data_state, bytes) else (data_state or "")
+        states = _allgather_strings(text)
+        data = {"iterators": {str(i): s for i, s in enumerate(states)},
+                "process_count": len(states)}
+        self._pending = int(step)
+        try:
+            self.manager.save(int(step), args=ocp.args.Composite(
+                state=ocp.args.StandardSave(state),
+                config=ocp.args.JsonSave(_normalise(config.to_dict())),
+                data=ocp.args.JsonSave(data)))
+        except Exception as e:
+            raise CheckpointSaveError(self._save_failure(step, e)) from e
+
+    def _save_failure(self, step, e) -> str:
+        return (f"could not write checkpoint step {step} in {self.directory}: "
+                f"{type(e).__name__}: {e}. The last complete checkpoint is step "
+                f"{self.latest_complete_step()}; free space or fix the folder's permissions "
+                f"and run again with the same --workdir to resume from it.")
+
+    def latest_complete_step(self) -> Optional[int]:
+        """The newest finished step on disk (read from the folder, not orbax's cache)."""
+        if not os.path.isdir(self.directory):
+            return None
+        steps = [int(n) for n in os.listdir(self.directory)
+                 if re.fullmatch(r"\d+", n) and os.path.isdir(os.path.join(self.directory, n))]
+        return max(steps) if steps else None
+
+    def _unreadable(self, step, e) -> CheckpointReadError:
+        older = [s for s in self.all_steps() if s < step]
+        hint = (f" The previous step is {max(older)}: restore_variables(..., fallback=True) "
+                f"uses it." if older else " There is no earlier step.")
+        return CheckpointReadError(f"checkpoint step {step} in {self.directory} cannot be read "
+                                   f"({type(e).__name__}: {_first_line(e)}).{hint}")
 
     def read_config(self, step: Optional[int] = None) -> dict:
         step = self.latest_step() if step is None else step
         if step is None:
             raise FileNotFoundError(f"no checkpoint in {self.directory}")
-        return self.manager.restore(step, args=ocp.args.Composite(
-            config=ocp.args.JsonRestore())).config
+        try:
+            return self.manager.restore(step, args=ocp.args.Composite(
+                config=ocp.args.JsonRestore())).config
+        except Exception as e:
+            raise self._unreadable(step, e) from e
 
     def restore(self, abstract_state: Any, config: ml_collections.ConfigDict,
-                step: Optional[int] = None):
-        """Restores (state, data_state bytes or None, step); refuses another config."""
+                step: Optional[int] = None, *, with_data: bool = True):
+        """Restores (state, data_state bytes or None, step); refuses another config.
+        with_data=False skips the data-iterator states (inference needs none)."""
         step = self.latest_step() if step is None else step
         if step is None:
             raise FileNotFoundError(f"no checkpoint in {self.directory}")
         saved_cfg = self.read_config(step)
         check_compatible(saved_cfg, config.to_dict(), f"{self.directory}/{step}")
-        r = self.manager.restore(step, args=ocp.args.Composite(
-            state=ocp.args.StandardRestore(abstract_state), data=ocp.args.JsonRestore()))
-        it = r.data.get("iterator") if r.data else None
+        items = dict(state=ocp.args.StandardRestore(abstract_state))
+        if with_data:
+            items["data"] = ocp.args.JsonRestore()
+        try:
+            r = self.manager.restore(step, args=ocp.args.Composite(**items))
+        except Exception as e:
+            raise self._unreadable(step, e) from e
+        it = _iterator_state(r.data, f"{self.directory}/{step}") if with_data else None
         return r.state, (it.encode() if isinstance(it, str) else it), step
 
     def wait(self) -> None:
-        self.manager.wait_until_finished()
+        """Waits for the pending save; raises `CheckpointSaveError` when it failed."""
+        try:
+            self.manager.wait_until_finished()
+        except Exception as e:
+            raise CheckpointSaveError(self._save_failure(self._pending, e)) from e
 
     def close(self) -> None:
         self.manager.close()
 
 
-def _abstract_train_state(config: ml_collections.ConfigDict, sharding=None):
-    from stereodiff_jax import training
+def _iterator_state(data: Optional[dict], where: str) -> Optional[str]:
+    """This process's data-iterator state from a checkpoint's `data` item."""
+    if not data:
+        return None
+    if "iterators" not in data:  # written before per-process states: one process only
+        if jax.process_count() > 1:
+            raise ValueError(f"checkpoint {where} holds one data-iterator state; resume it "
+                             f"with one process")
+        return data.get("iterator")
+    saved = int(data.get("process_count", len(data["iterators"])))
+    if saved != jax.process_count():
+        raise ValueError(f"checkpoint {where} was written by {saved} processes; resume it with "
+                         f"{saved} (this run has {jax.process_count()}): each process "
+                         f"continues its own part of the data stream")
+    return data["iterators"][str(jax.process_index())] or None
 
-    abstract = jax.eval_shape(lambda k: training.create_train_state(config, k),
+
+def _abstract_train_state(config: ml_collections.ConfigDict, sharding=None):
+    from stereodiff_jax import train_step as step_lib
+
+    abstract = jax.eval_shape(lambda k: step_lib.create_train_state(config, k),
                               jax.random.PRNGKey(0))
     if sharding is None:
         return abstract
@@ -120,30 +217,68 @@ def _abstract_train_state(config: ml_collections.ConfigDict, sharding=None):
         lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), abstract)
 
 
-def restore_variables(checkpoint_dir: str, step: Optional[int] = None):
+def restore_variables(checkpoint_dir: str, step: Optional[int] = None, *,
+                      fallback: bool = False):
     """Loads a checkpoint for inference: (variables {"params", "batch_stats"}, config).
 
     The parameters are the run's EMA weights when it kept them (`train.ema_decay` > 0).
 
     `checkpoint_dir` is the folder holding the numbered steps (a run's `<workdir>/checkpoints`),
-    a run's workdir, or a weights folder written by `stereodiff_jax.weights.save_weights`.
+    a run's workdir, one step's folder (`.../checkpoints/400`), or a weights folder written
+    by `stereodiff_jax.weights.save_weights`. An unreadable step raises
+    `CheckpointReadError` naming the folder and the step; with `fallback=True` the newest
+    earlier step that reads is used instead (and said on stderr).
     """
     d = os.path.abspath(checkpoint_dir)
     from stereodiff_jax import weights
 
     if weights.is_weights_folder(d):  # shipped inference weights (stereodiff_jax.weights)
         return weights.load_weights(d)
-    if os.path.isdir(os.path.join(d, "checkpoints")):
-        d = os.path.join(d, "checkpoints")
-    if not os.path.isdir(d):
+    if not os.path.exists(d):
         raise FileNotFoundError(f"checkpoint folder {d} does not exist")
-    ck = Checkpointer(d, async_save=False)
+    if not os.path.isdir(d):
+        raise NotADirectoryError(f"checkpoint {d} is a file; pass a run's workdir, its "
+                                 f"checkpoints/ folder or one step's folder")
+    base = os.path.basename(d.rstrip(os.sep))
+    if re.fullmatch(r"\d+", base) and os.path.isdir(os.path.join(d, "state")):
+        if step is not None and int(step) != int(base):
+            raise ValueError(f"{d} is the folder of step {base}, but step={step} was asked")
+        d, step = os.path.dirname(d), int(base)  # one step's folder
+    elif os.path.isdir(os.path.join(d, "checkpoints")):
+        d = os.path.join(d, "checkpoints")
+    ck = Checkpointer(d, async_save=False, read_only=True)
     try:
-        saved = ck.read_config(step)
-        config = ml_collections.ConfigDict(saved)
-        state, _, _ = ck.restore(_abstract_train_state(config), config, step)
+        steps = ck.all_steps()
+        if not steps:
+            raise FileNotFoundError(
+                f"no checkpoint in {d} (no numbered step folder); pass a run's workdir, its "
+                f"checkpoints/ folder, a step folder or a weights folder")
+        if step is not None and int(step) not in steps:
+            raise FileNotFoundError(f"no step {step} in {d}; it holds steps {sorted(steps)}")
+        candidates = sorted((s for s in steps if step is None or s <= int(step)), reverse=True)
+        if not fallback:
+            candidates = candidates[:1]
+        first_error = None
+        for s in candidates:
+            try:
+                config = ml_collections.ConfigDict(ck.read_config(s))
+                # onto this process's first device, whatever the devices or processes of
+                # the run that wrote it (orbax refuses a restore into the saved topology)
+                one = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+                state, _, _ = ck.restore(_abstract_train_state(config, one), config, s,
+                                         with_data=False)
+            except CheckpointReadError as e:
+                first_error = first_error or e
+                continue
+            if first_error is not None:
+                import sys
+
+                print(f"warning: {first_error}\nusing step {s} instead", file=sys.stderr)
+            break
+        else:
+            raise first_error
     finally:
         ck.close()
-    from stereodiff_jax.training import inference_variables
+    from stereodiff_jax.train_step import inference_variables
 
     return inference_variables(state), config

@@ -12,15 +12,44 @@ import ml_collections
 from stereodiff_jax.models.stereodiffuer import ModelConfig
 
 
+def packaged_configs_dir() -> str:
+    """The folder of the `configs` package installed with stereodiff-jax."""
+    import configs
+
+    return os.path.dirname(os.path.abspath(configs.__file__))
+
+
+def resolve_config_path(value: str) -> str:
+    """A config argument -> a file: an existing path as given, else a packaged config named
+    by its file name ("small", "small.py" or "configs/small.py"), so the command-line tools
+    work from any folder after `pip install`."""
+    if os.path.isfile(value):
+        return os.path.abspath(value)
+    name = os.path.basename(value)
+    if not name.endswith(".py"):
+        name += ".py"
+    try:
+        candidate = os.path.join(packaged_configs_dir(), name)
+    except ImportError:
+        candidate = None
+    if candidate and os.path.isfile(candidate) and os.path.dirname(value) in ("", "configs"):
+        return candidate
+    known = ""
+    if candidate:
+        known = ", ".join(sorted(os.path.splitext(f)[0] for f in os.listdir(
+            os.path.dirname(candidate)) if f.endswith(".py") and not f.startswith("_")))
+    raise FileNotFoundError(f"config file {os.path.abspath(value)} does not exist"
+                            + (f"; packaged configs: {known}" if known else ""))
+
+
 def load_config(path: str) -> ml_collections.ConfigDict:
-    """Imports a config file by path and returns its `get_config()`.
+    """Imports a config file (a path, or a packaged config's name) and returns its
+    `get_config()`.
 
     The folder above the file's folder goes on sys.path, so a config may import its parent
     config as `from configs import default`.
     """
-    path = os.path.abspath(path)
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"config file {path} does not exist")
+    path = resolve_config_path(path)
     root = os.path.dirname(os.path.dirname(path))
     if root not in sys.path:
         sys.path.insert(0, root)

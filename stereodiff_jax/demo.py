@@ -39,7 +39,7 @@ def main(argv=None) -> dict:
     from stereodiff_jax.data.datasets import BundledMiddlebury
     from stereodiff_jax.data.synthetic import SyntheticStereo
     from stereodiff_jax.data.synthetic_planes import PlanesStereo
-    from stereodiff_jax.trainer import train
+    from stereodiff_jax.train_loop import train
 
     config = load_config(args.config)
     if args.train_steps is not None:
@@ -48,7 +48,7 @@ def main(argv=None) -> dict:
     t0 = time.perf_counter()
     result = train(config, args.out)
     train_s = time.perf_counter() - t0
-    from stereodiff_jax.training import inference_variables
+    from stereodiff_jax.train_step import inference_variables
 
     variables = inference_variables(result.state)
 

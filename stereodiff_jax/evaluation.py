@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import os
 import time
+import warnings
 from typing import Optional, Sequence
 
 import jax
@@ -57,15 +58,64 @@ def figure(sample: dict, pred: inference.Prediction, sgbm: Optional[np.ndarray],
     return viz.compose(panels, columns=3 if gt is not None else len(panels))
 
 
+class _RangeCheck:
+    """Ground truth the model cannot reach: disparities >= max_disp, and Middlebury / ETH3D
+    calib `ndisp` above max_disp. Warned once per dataset, with the fraction, and reported."""
+
+    def __init__(self, name: str, max_disp: float, bounded: bool):
+        self.name, self.max_disp, self.bounded = name, max_disp, bounded
+        self.beyond = self.valid = 0
+        self.ndisp_over = []
+
+    def update(self, sample: dict) -> None:
+        if "disp" in sample:
+            gt = sample["disp"]
+            v = sample["valid"].astype(bool) & np.isfinite(gt) & (gt > 0)
+            self.valid += int(v.sum())
+            self.beyond += int((v & (gt >= self.max_disp)).sum())
+        if int(sample.get("ndisp", 0)) > self.max_disp:
+            self.ndisp_over.append((str(sample.get("id", "?")), int(sample["ndisp"])))
+
+    def finish(self) -> dict:
+        frac = self.beyond / max(self.valid, 1)
+        if self.beyond:
+            what = ("left out of the scores (this dataset scores 0 < gt < max_disp)"
+                    if self.bounded else "scored, although the model cannot predict them")
+            warnings.warn(f"{self.name}: {frac:.3%} of the valid ground-truth pixels "
+                          f"({self.beyond}) have disparity >= the model's max_disp "
+                          f"{self.max_disp:g}; they are {what}", stacklevel=3)
+        if self.ndisp_over:
+            shown = ", ".join(f"{i} (ndisp {d})" for i, d in self.ndisp_over[:5])
+            warnings.warn(f"{self.name}: {len(self.ndisp_over)} pair(s) have a calib ndisp above "
+                          f"the model's max_disp {self.max_disp:g}: {shown}"
+                          + (" ..." if len(self.ndisp_over) > 5 else ""), stacklevel=3)
+        return {"gt_beyond_max_disp_fraction": frac,
+                "ndisp_above_max_disp": [list(x) for x in self.ndisp_over]}
+
+
+def uncertainty_maps(pred: inference.Prediction) -> dict:
+    """The three per-pixel uncertainty maps we compare (larger = less sure)."""
+    return {"seed spread": pred.samples_std,
+            "1 - confidence": 1.0 - pred.confidence,
+            "|refined - initial|": np.abs(pred.refined - pred.initial)}
+
+
 def evaluate_source(variables, config, source, *, name: str, num_steps: Optional[int] = None,
                     max_pairs: Optional[int] = None, out_dir: Optional[str] = None,
                     num_figures: int = 4, with_sgbm: bool = True,
                     runtime_steps: Sequence[int] = (), key=None,
-                    pad_fill: Optional[str] = None) -> dict:
-    """Scores `source` and returns {"methods": {method: summary}, "runtime_s", "num_pairs"}.
+                    pad_fill: Optional[str] = None, progress: bool = False,
+                    uncertainty_samples: int = 0) -> dict:
+    """Scores `source` and returns {"methods": {method: summary}, "runtime_s", "num_pairs",
+    "gt_beyond_max_disp_fraction", "ndisp_above_max_disp"}.
 
     Each summary is `ErrorAccumulator.summary()`: pooled and image_mean, per region.
     With `variables=None` only SGBM is scored (a reference computed once).
+    progress: a progress bar over the pairs (stderr).
+    uncertainty_samples: K > 0 runs K samplers per pair (`predict(num_samples=K)`; the
+      refined row is then their mean) and adds "uncertainty": the sparsification / AUSE /
+      Spearman summary (`uncertainty.UncertaintyAccumulator`) of three maps: the seed
+      spread, 1 - confidence and |refined - initial|, against the refined map's error.
     """
     if variables is None:
         if not with_sgbm:
@@ -78,16 +128,32 @@ def evaluate_source(variables, config, source, *, name: str, num_steps: Optional
     bounded = name in BOUNDED_SOURCES
     if out_dir:
         os.makedirs(out_dir, exist_ok=True)
-    for i in range(n):
+    range_check = _RangeCheck(name, D, bounded)
+    K = int(uncertainty_samples)
+    unc = None
+    if K > 0:
+        from stereodiff_jax.uncertainty import UncertaintyAccumulator
+
+        unc = UncertaintyAccumulator()
+    pairs = range(n)
+    if progress:
+        from tqdm import tqdm
+
+        pairs = tqdm(pairs, desc=f"evaluate {name}", unit="pair", dynamic_ncols=True)
+    for i in pairs:
         s = source[i]
+        range_check.update(s)
         pred = inference.predict(variables, s["left"], s["right"], config=config,
-                                 num_steps=steps, key=key, pad_fill=pad_fill)
+                                 num_steps=steps, key=key, pad_fill=pad_fill,
+                                 num_samples=max(K, 1))
         sg = baselines.sgbm(s["left"], s["right"], max_disp=int(D)) if with_sgbm else None
         if "disp" in s:
             m = _masks(s, D, bounded)
             gt = np.where(m["all"], s["disp"], 0.0)
             accs["initial"].update(pred.initial, gt, m)
             accs["refined"].update(pred.refined, gt, m)
+            if unc is not None:
+                unc.update(uncertainty_maps(pred), np.abs(pred.refined - gt), m["all"])
             if with_sgbm:
                 accs["sgbm"].update(sg, gt, m)
         if out_dir and i < num_figures:
@@ -95,7 +161,11 @@ def evaluate_source(variables, config, source, *, name: str, num_steps: Optional
 
             write_image(os.path.join(out_dir, f"{name}_{i:03d}.png"), figure(s, pred, sg, D))
     report = {"num_pairs": n, "num_steps": steps,
-              "methods": {m: a.summary() for m, a in accs.items()}}
+              "methods": {m: a.summary() for m, a in accs.items()},
+              **range_check.finish()}
+    if unc is not None:
+        report["uncertainty"] = unc.summary()
+        report["uncertainty_samples"] = K
     if runtime_steps and n:
         s = source[0]
         rt = {}

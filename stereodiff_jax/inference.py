@@ -10,6 +10,7 @@ One compiled program per (input shape, step count, settings).
 from __future__ import annotations
 
 import dataclasses
+import os
 from typing import Optional
 
 import jax
@@ -35,6 +36,7 @@ class Prediction:
     refined: np.ndarray  # [H, W] float32, px: the diffusion-refined finest-scale map
     initial: np.ndarray  # [H, W] float32, px: the finest initial (soft-argmin) map
     confidence: np.ndarray  # [H, W] float32: finest-scale peak probability, upsampled
+    samples_std: Optional[np.ndarray] = None  # [H, W] float32, px: spread over the samples
 
 
 @dataclasses.dataclass(frozen=True)
@@ -72,33 +74,129 @@ def start_state(settings: SamplerSettings, schedule, cond, noise):
     return noise
 
 
-def predict_padded(variables, left, right, key, *, settings: SamplerSettings):
-    """The jit-able core. left/right float [-1, 1], [B, H, W, 3] with H, W multiples of 64.
+def sample_keys(key: jax.Array, num_samples: int) -> jax.Array:
+    """[K] keys of the K samplers: the first is `key` itself (so K = 1 is the single
+    prediction), the others fold 1..K-1 into it."""
+    if num_samples < 1:
+        raise ValueError(f"num_samples must be at least 1, got {num_samples}")
+    return jnp.stack([key] + [jax.random.fold_in(key, k) for k in range(1, num_samples)])
 
-    Returns (refined [B, H, W], initial [B, H, W], confidence [B, H, W]) in pixels.
+
+def predict_padded(variables, left, right, keys, *, settings: SamplerSettings):
+    """The jit-able core. left/right float [-1, 1], [B, H, W, 3] with H, W multiples of 64;
+    keys [K, 2]: one start-noise key per sample.
+
+    The stereo part and the condition run once; the K samplers run as ONE batch of K x B
+    on the leading axis (a single scan). Returns (refined [B, H, W], initial [B, H, W],
+    confidence [B, H, W], samples_std [B, H, W]) in pixels: `refined` is the mean of the K
+    refined maps (the Monte-Carlo estimate of the posterior mean; with K = 1 it is that one
+    sample, bit for bit the single prediction) and `samples_std` their standard deviation.
     """
     cfg = settings.model
     model = StereoDiffuer(cfg)
     out = model.apply(variables, left, right, train=False)
     B, H, W, _ = left.shape
+    K = keys.shape[0]
     cond = out.condition[-1]  # the finest scale, built once
     hr, wr = cond.shape[1], cond.shape[2]
     schedule = sched_lib.cosine_schedule(settings.num_timesteps, settings.cosine_s)
-    noise = jax.random.normal(key, (B, hr, wr), jnp.float32)
-    y_init = start_state(settings, schedule, cond, noise)
+    # One draw per key, shared by the batch: a pair starts from the same noise whether it
+    # is predicted alone or in a batch (the exported program relies on it).
+    noise = jax.vmap(lambda k: jax.random.normal(k, (1, hr, wr), jnp.float32))(keys)
+    noise = jnp.broadcast_to(noise, (K, B, hr, wr))
+    cond_k = jnp.broadcast_to(cond[None], (K,) + cond.shape).reshape((K * B,) + cond.shape[1:])
+    y_init = start_state(settings, schedule, cond_k, noise.reshape(K * B, hr, wr))
 
     def denoise_fn(y, j, c):
         return model.apply(variables, y, j, c, method=StereoDiffuer.denoise)
 
-    y0 = reverse_sample(denoise_fn, schedule, settings.indices, y_init, cond,
+    y0 = reverse_sample(denoise_fn, schedule, settings.indices, y_init, cond_k,
                         clip_y0=(-1.0, 1.0) if settings.clip_y0 else None)
-    refined = denormalize_disparity(resize_map(y0, H, W), cfg.max_disp)
+    maps = denormalize_disparity(resize_map(y0, H, W), cfg.max_disp).reshape(K, B, H, W)
+    refined = maps[0] if K == 1 else jnp.mean(maps, axis=0)
+    spread = jnp.std(maps, axis=0)
     initial = out.disp_init[-1]
     conf = resize_map(out.confidence[-1], H, W)
-    return refined, initial, conf
+    return refined, initial, conf, spread
 
 
 _predict_jit = jax.jit(predict_padded, static_argnames=("settings",))
+
+
+class InputTooLargeError(ValueError):
+    """The pair's compiled program would not fit the memory budget."""
+
+
+def check_image_array(img, name: str) -> np.ndarray:
+    """An RGB uint8 [H, W, 3] array, or a ValueError saying what was given instead."""
+    a = np.asarray(img)
+    if a.dtype != np.uint8:
+        what = f"dtype {a.dtype}"
+        if a.size and np.issubdtype(a.dtype, np.number):
+            finite = np.isfinite(a) if np.issubdtype(a.dtype, np.floating) else np.ones(a.shape, bool)
+            if not finite.all():
+                raise ValueError(f"{name} image has {int((~finite).sum())} NaN or infinite "
+                                 f"values ({what}, shape {a.shape}); predict takes RGB uint8")
+            lo, hi = float(a.min()), float(a.max())
+            what += f" with values in [{lo:g}, {hi:g}]"
+            if np.issubdtype(a.dtype, np.floating) and hi <= 1.0:
+                what += ": scale it with (img * 255).round().astype(np.uint8)"
+            elif a.dtype == np.uint16:
+                what += ": stereodiff_jax.data.io.to_rgb_uint8 scales 16-bit images"
+        raise ValueError(f"{name} image must be RGB uint8 [H, W, 3], got {what}")
+    if a.ndim != 3 or a.shape[2] != 3:
+        hint = (" (stereodiff_jax.data.io.to_rgb_uint8 expands grey and drops alpha)"
+                if a.ndim == 2 or (a.ndim == 3 and a.shape[2] in (1, 4)) else "")
+        raise ValueError(f"{name} image must be RGB uint8 [H, W, 3], got shape {a.shape}{hint}")
+    return a
+
+
+def available_memory_bytes(device=None) -> Optional[int]:
+    """Free memory of `device`: the allocator's limit minus use on accelerators, the host's
+    available RAM on CPU; None when unknown."""
+    device = device or jax.devices()[0]
+    try:
+        stats = device.memory_stats()
+    except Exception:  # not every backend implements it
+        stats = None
+    if stats and "bytes_limit" in stats:
+        return int(stats["bytes_limit"]) - int(stats.get("bytes_in_use", 0))
+    if device.platform == "cpu":
+        try:
+            return int(os.sysconf("SC_AVPHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
+        except (ValueError, OSError, AttributeError):
+            return None
+    return None
+
+
+def _size(n: int) -> str:
+    return f"{n / 2**30:.1f} GiB" if n >= 2**30 else f"{n / 2**20:.1f} MiB"
+
+
+_compiled: dict = {}
+
+
+def _compiled_predict(variables, lp, rp, key, settings: SamplerSettings, size: tuple,
+                      memory_budget: Optional[int]):
+    """The compiled predict for these shapes, refused before it runs when XLA's own memory
+    estimate of the program exceeds `memory_budget` bytes (never an out-of-memory crash)."""
+    tree = jax.tree_util.tree_structure(variables)
+    k = (tree, lp.shape, key.shape, settings)
+    if k not in _compiled:
+        _compiled[k] = _predict_jit.lower(variables, lp, rp, key, settings=settings).compile()
+    exe = _compiled[k]
+    if memory_budget is not None:
+        m = exe.memory_analysis()
+        need = None if m is None else int(m.temp_size_in_bytes + m.argument_size_in_bytes
+                                          + m.output_size_in_bytes)
+        if need is not None and need > memory_budget:
+            h, w = size
+            raise InputTooLargeError(
+                f"a {w} x {h} pair (padded {lp.shape[2]} x {lp.shape[1]}) needs about "
+                f"{_size(need)} for {settings.model.max_disp}-px disparities, over the budget "
+                f"of {_size(memory_budget)}; downscale the pair (and its "
+                f"disparities) or pass a larger memory_budget")
+    return exe
 
 
 PAD_FILL = "reflect"
@@ -109,11 +207,8 @@ def prepare_pair(left: np.ndarray, right: np.ndarray, pad_fill: Optional[str] = 
 
     pad_fill: "reflect" (default) or "constant" (zeros = mid grey).
     """
+    left, right = check_image_array(left, "left"), check_image_array(right, "right")
     check_stereo_pair(left, right)
-    for name, img in (("left", left), ("right", right)):
-        a = np.asarray(img)
-        if a.ndim != 3 or a.shape[2] != 3:
-            raise ValueError(f"{name} image must be [H, W, 3] RGB, got shape {a.shape}")
     l = np.asarray(left, np.float32) / 127.5 - 1.0
     r = np.asarray(right, np.float32) / 127.5 - 1.0
     # Reflected, not grey, padding: training never sees constant rows, and a constant band
@@ -125,7 +220,9 @@ def prepare_pair(left: np.ndarray, right: np.ndarray, pad_fill: Optional[str] = 
 
 def predict(variables, left: np.ndarray, right: np.ndarray, *,
             config: ml_collections.ConfigDict, num_steps: int = 4,
-            key: Optional[jax.Array] = None, pad_fill: Optional[str] = None) -> Prediction:
+            key: Optional[jax.Array] = None, pad_fill: Optional[str] = None,
+            memory_budget: Optional[int] = -1, num_samples: int = 1,
+            keys: Optional[jax.Array] = None) -> Prediction:
     """Predicts the disparity of a rectified pair of any size.
 
     Args:
@@ -136,6 +233,14 @@ def predict(variables, left: np.ndarray, right: np.ndarray, *,
       key: PRNG key of the start noise; `config.diffusion.eval_seed` when None.
       pad_fill: how the pair is padded to multiples of 64: "reflect" or "constant" (grey);
         `inference.PAD_FILL` ("reflect") when None.
+      memory_budget: bytes the compiled program may use (XLA's estimate, checked before it
+        runs; `InputTooLargeError` beyond it); -1: the device's free memory
+        (`available_memory_bytes`); None: no check. Large pairs are refused, not tiled.
+      num_samples: K reverse processes from K start noises (`sample_keys(key, K)`), run in
+        one compiled program next to a single stereo pass; `refined` is then their mean and
+        `samples_std` their spread (zeros for K = 1).
+      keys: [K, 2] start-noise keys, overriding `key` / `num_samples` (tests: equal keys
+        must give zero spread).
 
     Returns:
       A `Prediction` with `refined`, `initial` and `confidence`, each [H, W] float32.
@@ -144,8 +249,11 @@ def predict(variables, left: np.ndarray, right: np.ndarray, *,
     if key is None:
         key = jax.random.PRNGKey(int(config.diffusion.eval_seed))
     lp, rp, pad = prepare_pair(left, right, pad_fill or PAD_FILL)
-    refined, initial, conf = _predict_jit(variables, jnp.asarray(lp), jnp.asarray(rp), key,
-                                          settings=settings)
-    out = [np.asarray(unpad(np.asarray(x)[0], pad), np.float32) for x in (refined, initial, conf)]
-    return Prediction(refined=out[0], initial=out[1], confidence=out[2])
+    lp, rp = jnp.asarray(lp), jnp.asarray(rp)
+    keys = sample_keys(key, int(num_samples)) if keys is None else jnp.asarray(keys)
+    budget = available_memory_bytes() if memory_budget == -1 else memory_budget
+    exe = _compiled_predict(variables, lp, rp, keys, settings, np.shape(left)[:2], budget)
+    outs = exe(variables, lp, rp, keys)
+    r, i, c, sd = [np.asarray(unpad(np.asarray(x)[0], pad), np.float32) for x in outs]
+    return Prediction(refined=r, initial=i, confidence=c, samples_std=sd)
 

@@ -11,7 +11,8 @@ import sys  # noqa: E402
 
 import jax  # noqa: E402
 
-# configs/ is a plain folder at the repository root (not installed): make it importable.
+# configs/ is installed as a package with stereodiff-jax; from a bare checkout the
+# repository root makes it importable.
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 jax.config.update("jax_num_cpu_devices", 2)

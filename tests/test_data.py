@@ -4,6 +4,7 @@ import os
 import warnings
 
 import cv2
+import grain
 import numpy as np
 import pytest
 
@@ -131,6 +132,10 @@ def test_middlebury_eval3_and_eth3d(tmp_path):
     assert s["left"].shape == (IMG_H, IMG_W, 3)
     with pytest.raises(FileNotFoundError, match="two_view_test"):
         datasets.ETH3D(str(e), "test")
+    cv2.imwrite(str(sc / "mask0nocc.png"), mask[:, :-1])  # one column short
+    with pytest.raises(io.StereoIOError, match=r"Teddy/mask0nocc\.png: mask is 9 x 6, but the "
+                                               r"image .*im0\.png is 10 x 6"):
+        datasets.Middlebury(str(tmp_path / "MiddEval3"), resolution="H")[0]
 
 
 def test_bundled_middlebury():
@@ -197,6 +202,35 @@ def test_pipeline_crops_consistently_and_resumes():
         np.testing.assert_array_equal(got["disp"], e["disp"])
     it3 = iter(pipeline.make_train_loader(_PositionSource(), batch_size=2, crop=(8, 16), seed=3))
     np.testing.assert_array_equal(next(it3)["disp"], first[0]["disp"])  # same seed, same data
+
+
+def test_global_batches_do_not_depend_on_the_process_count():
+    """Two per-process loaders (batch 1, shards 0 and 1 of 2) together read, step by step,
+    the same examples and crops as one loader with batch 2, and with one process the stream
+    is grain's own IndexSampler's."""
+    src = _PositionSource()
+    one = iter(pipeline.make_train_loader(src, batch_size=2, crop=(8, 16), seed=3,
+                                          shard=grain.sharding.NoSharding()))
+    parts = [iter(pipeline.make_train_loader(
+        src, batch_size=1, crop=(8, 16), seed=3,
+        shard=grain.sharding.ShardOptions(shard_index=p, shard_count=2, drop_remainder=True)))
+        for p in range(2)]
+    reference = iter(grain.DataLoader(
+        data_source=src, sampler=grain.samplers.IndexSampler(
+            num_records=len(src), shuffle=True, seed=3),
+        operations=[pipeline.RandomCrop((8, 16)), grain.transforms.Batch(2, drop_remainder=True)]))
+    for _ in range(6):  # 12 examples: more than one epoch of the 10-record source
+        a = next(one)["disp"]
+        b = np.concatenate([next(p)["disp"] for p in parts])
+        np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(a, next(reference)["disp"])
+    states = [p.get_state() for p in parts]
+    assert states[0] != states[1]  # each process has its own position
+    fresh = iter(pipeline.make_train_loader(
+        src, batch_size=1, crop=(8, 16), seed=3,
+        shard=grain.sharding.ShardOptions(shard_index=1, shard_count=2, drop_remainder=True)))
+    with pytest.raises(ValueError, match="Sampler"):
+        fresh.set_state(states[0])  # process 1 cannot take process 0's state
 
 
 def test_crop_pads_small_images_as_invalid():

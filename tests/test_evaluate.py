@@ -2,18 +2,16 @@
 
 import json
 import os
-import sys
 
 import cv2
 import numpy as np
 import pytest
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, REPO)
+from stereodiff_jax import metrics
+from stereodiff_jax.cli import evaluate
+from stereodiff_jax.data import io
 
-import evaluate  # noqa: E402
-from stereodiff_jax import metrics  # noqa: E402
-from stereodiff_jax.data import io  # noqa: E402
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 SMOKE = os.path.join(REPO, "configs", "smoke.py")
 
@@ -72,3 +70,65 @@ def test_kitti_submission_export(tmp_path):
     for i, (h, w) in sizes.items():
         raw = cv2.imread(str(sub_dir / "disp_0" / f"{i:06d}_10.png"), cv2.IMREAD_UNCHANGED)
         assert raw.dtype == np.uint16 and raw.shape == (h, w) and (raw > 0).all()
+
+
+def test_ground_truth_beyond_max_disp_and_ndisp_are_reported():
+    from stereodiff_jax.evaluation import _RangeCheck
+
+    gt = np.array([[10.0, 70.0], [0.0, 64.0]], np.float32)  # 2 of 3 valid pixels >= 64
+    check = _RangeCheck("middlebury", 64.0, bounded=False)
+    check.update({"disp": gt, "valid": gt > 0, "ndisp": 128, "id": "Piano"})
+    check.update({"disp": gt, "valid": gt > 0, "ndisp": 60, "id": "Teddy"})
+    with pytest.warns(UserWarning) as record:
+        out = check.finish()
+    text = " ".join(str(w.message) for w in record)
+    assert "66.667% of the valid ground-truth pixels (4) have disparity >= " in text
+    assert "1 pair(s) have a calib ndisp above the model's max_disp 64: Piano (ndisp 128)" in text
+    assert out["gt_beyond_max_disp_fraction"] == pytest.approx(4 / 6)
+    assert out["ndisp_above_max_disp"] == [["Piano", 128]]
+
+
+@pytest.mark.parametrize("flag, value", [("--steps", "0"), ("--steps", "-2"),
+                                         ("--max_pairs", "0"), ("--steps", "four")])
+def test_non_positive_counts_are_refused(flag, value, capsys):
+    with pytest.raises(SystemExit):
+        evaluate.main(["--config", SMOKE, "--dataset", "synthetic", flag, value])
+    assert flag in capsys.readouterr().err
+
+
+def test_packaged_configs_are_found_by_name_from_any_folder(tmp_path, monkeypatch):
+    from stereodiff_jax.config_utils import load_config, resolve_config_path
+
+    monkeypatch.chdir(tmp_path)
+    for name in ("smoke", "smoke.py", "configs/smoke.py"):
+        assert resolve_config_path(name) == os.path.join(REPO, "configs", "smoke.py")
+    assert load_config("smoke").name == "smoke"
+    with pytest.raises(FileNotFoundError, match=r"nothing\.py does not exist; packaged configs: "
+                                                r"default, .*smoke"):
+        resolve_config_path("nothing.py")
+    mine = tmp_path / "mine.py"  # a user's own file wins over a packaged name
+    mine.write_text("from configs import smoke\n\ndef get_config():\n    c = smoke.get_config()"
+                    "\n    c.name = 'mine'\n    return c\n")
+    assert load_config(str(mine)).name == "mine"
+
+
+def test_uncertainty_outputs_in_dataset_and_own_pair_modes(tmp_path):
+    full = evaluate.main(["--config", SMOKE, "--dataset", "synthetic", "--max_pairs", "1",
+                          "--steps", "1", "--num_figures", "0", "--no_sgbm", "--uncertainty", "2",
+                          "--out", str(tmp_path / "ds")])
+    u = full["synthetic"]["uncertainty"]
+    assert set(u["maps"]) == {"seed spread", "1 - confidence", "|refined - initial|"}
+    for r in u["maps"].values():
+        assert r["ause_epe"] >= -1e-9 and len(r["curve_epe"]) == 100
+    assert "### Uncertainty: synthetic (1 pairs, 2 samples)" in (tmp_path / "ds" / "report.md").read_text()
+    assert (tmp_path / "ds" / "uncertainty_synthetic.png").stat().st_size > 1000
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 256, (64, 128, 3), np.uint8)  # the synthetic pairs' size: same program
+    io.write_image(tmp_path / "l.png", img)
+    io.write_image(tmp_path / "r.png", np.roll(img, -3, axis=1))
+    evaluate.main(["--config", SMOKE, "--left", str(tmp_path / "l.png"), "--right",
+                   str(tmp_path / "r.png"), "--steps", "1", "--uncertainty", "2",
+                   "--out", str(tmp_path / "own")])
+    sd = io.read_pfm(tmp_path / "own" / "uncertainty.pfm")
+    assert sd.shape == (64, 128) and np.isfinite(sd).all() and (sd >= 0).all()
+    assert io.read_image(tmp_path / "own" / "uncertainty_color.png").shape == (64, 128, 3)

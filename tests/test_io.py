@@ -1,5 +1,6 @@
 import struct
 import warnings
+import zlib
 
 import cv2
 import numpy as np
@@ -114,6 +115,67 @@ def test_read_image_conversions(tmp_path):
     with pytest.warns(UserWarning, match=r"deep\.png: 16-bit image scaled"):
         out = io.read_image(deep)
     assert out.dtype == np.uint8 and (out == 255).all()
+
+
+def _png_chunk(kind: bytes, payload: bytes) -> bytes:
+    return (struct.pack(">I", len(payload)) + kind + payload
+            + struct.pack(">I", zlib.crc32(kind + payload) & 0xFFFFFFFF))
+
+
+def _palette_png(indices: np.ndarray, palette: list, alpha: list = None) -> bytes:
+    """A colour-type-3 (palette) PNG written by hand: 8-bit indices into `palette`."""
+    h, w = indices.shape
+    raw = b"".join(b"\x00" + bytes(row.astype(np.uint8)) for row in indices)
+    out = b"\x89PNG\r\n\x1a\n" + _png_chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 3, 0, 0, 0))
+    out += _png_chunk(b"PLTE", bytes(np.asarray(palette, np.uint8).reshape(-1)))
+    if alpha is not None:
+        out += _png_chunk(b"tRNS", bytes(alpha))
+    return out + _png_chunk(b"IDAT", zlib.compress(raw)) + _png_chunk(b"IEND", b"")
+
+
+def test_rgba_palette_and_jpeg_with_trailing_data_read_correctly(tmp_path):
+    rgb = np.zeros((4, 5, 3), np.uint8)
+    rgb[..., 0], rgb[..., 1], rgb[:, 2:, 2] = 200, 30, 90
+    rgba = tmp_path / "rgba.png"
+    cv2.imwrite(str(rgba), np.concatenate([rgb[..., ::-1], np.full((4, 5, 1), 128, np.uint8)], 2))
+    with pytest.warns(UserWarning, match=r"rgba\.png: alpha channel dropped"):
+        np.testing.assert_array_equal(io.read_image(rgba), rgb)
+    palette = [(10, 20, 30), (200, 100, 0), (0, 255, 7)]
+    idx = np.array([[0, 1, 2, 1], [2, 2, 0, 1]])
+    expect = np.asarray(palette, np.uint8)[idx]
+    (tmp_path / "pal.png").write_bytes(_palette_png(idx, palette))
+    np.testing.assert_array_equal(io.read_image(tmp_path / "pal.png"), expect)
+    (tmp_path / "pal_t.png").write_bytes(_palette_png(idx, palette, alpha=[255, 0, 128]))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the transparency may come back as alpha: dropped
+        np.testing.assert_array_equal(io.read_image(tmp_path / "pal_t.png"), expect)
+    yy, xx = np.mgrid[0:16, 0:24]
+    big = np.stack([xx * 10, yy * 15, 120 + 0 * xx], -1).astype(np.uint8)  # smooth: JPEG-friendly
+    ok, jpg = cv2.imencode(".jpg", big[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 100])
+    jpg = jpg.tobytes()
+    (tmp_path / "plain.jpg").write_bytes(jpg)
+    plain = io.read_image(tmp_path / "plain.jpg")
+    assert np.abs(plain.astype(int) - big).mean() < 8  # quality 100: close to the original
+    for tail in (b"MPF trailer \xff\xd8 written by a phone", b"\x00" * 100):
+        (tmp_path / "tail.jpg").write_bytes(jpg + tail)
+        np.testing.assert_array_equal(io.read_image(tmp_path / "tail.jpg"), plain)
+    (tmp_path / "cut.jpg").write_bytes(jpg[: len(jpg) // 2])
+    with pytest.raises(io.StereoIOError, match=r"cut\.jpg: truncated JPEG"):
+        io.read_image(tmp_path / "cut.jpg")
+    progressive = cv2.imencode(".jpg", big, [cv2.IMWRITE_JPEG_PROGRESSIVE, 1])[1].tobytes()
+    (tmp_path / "prog.jpg").write_bytes(progressive + b"junk")
+    assert io.read_image(tmp_path / "prog.jpg").shape == (16, 24, 3)
+
+
+def test_non_image_files_are_named(tmp_path):
+    (tmp_path / "notes.png").write_text("this is not an image")
+    with pytest.raises(io.StereoIOError, match=r"notes\.png: not a readable image"):
+        io.read_image(tmp_path / "notes.png")
+    (tmp_path / "empty.jpg").write_bytes(b"")
+    with pytest.raises(io.StereoIOError, match=r"empty\.jpg: empty file"):
+        io.read_image(tmp_path / "empty.jpg")
+    with pytest.raises(FileNotFoundError, match=r"missing\.png"):
+        io.read_image(tmp_path / "missing.png")
 
 
 def test_read_stereo_pair_size_mismatch(tmp_path):

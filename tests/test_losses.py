@@ -4,7 +4,7 @@ import optax
 import pytest
 from configs import default
 
-from stereodiff_jax import training
+from stereodiff_jax import train_step as step_lib
 from stereodiff_jax.losses import masked_mse, stereodiffuer_loss, training_valid_mask
 
 
@@ -31,14 +31,14 @@ def test_loss_hand_computed():
 
 def test_paper_learning_rate_schedule():
     c = default.get_config()
-    lr = training.learning_rate_schedule(c)
+    lr = step_lib.learning_rate_schedule(c)
     spe = c.train.steps_per_epoch
     assert float(lr(0)) == pytest.approx(1e-3)
     assert float(lr(14 * spe - 1)) == pytest.approx(1e-3)
     assert float(lr(14 * spe)) == pytest.approx(5e-4)
     assert float(lr(16 * spe)) == pytest.approx(2.5e-4)
     assert float(lr(18 * spe)) == pytest.approx(1.25e-4)
-    assert isinstance(training.make_optimizer(c), optax.GradientTransformation)
+    assert isinstance(step_lib.make_optimizer(c), optax.GradientTransformation)
 
 
 def test_stage_configs_follow_the_paper_recipe():
@@ -50,7 +50,7 @@ def test_stage_configs_follow_the_paper_recipe():
     for mod, epochs in ((kitti_mix, 300), (kitti2015, 500), (kitti2012, 500)):
         c = mod.get_config()
         assert c.train.num_steps == epochs * c.train.steps_per_epoch
-        lr = training.learning_rate_schedule(c)
+        lr = step_lib.learning_rate_schedule(c)
         b = 200 * c.train.steps_per_epoch
         assert float(lr(b - 1)) == pytest.approx(1e-3) and float(lr(b)) == pytest.approx(1e-4)
         assert c.train.batch_size == 6 and tuple(c.train.crop_size) == (256, 512)
@@ -74,7 +74,7 @@ def test_cosine_schedule_with_warmup():
     from configs import small
 
     c = small.get_config()
-    lr = training.learning_rate_schedule(c)
+    lr = step_lib.learning_rate_schedule(c)
     t = c.train
     assert float(lr(0)) == 0.0
     assert float(lr(t.warmup_steps // 2)) == pytest.approx(t.learning_rate / 2, rel=1e-5)
@@ -86,17 +86,17 @@ def test_cosine_schedule_with_warmup():
     assert float(lr(t.num_steps)) == pytest.approx(end, rel=1e-5)
     c.train.warmup_steps = t.num_steps
     with pytest.raises(ValueError, match="warmup_steps"):
-        training.learning_rate_schedule(c)
+        step_lib.learning_rate_schedule(c)
     c.train.lr_schedule = "linear"
     with pytest.raises(ValueError, match="lr_schedule"):
-        training.learning_rate_schedule(c)
+        step_lib.learning_rate_schedule(c)
 
 
 def test_ema_update_with_warmed_up_decay():
     ema = {"w": jnp.array([0.0, 1.0])}
     params = {"w": jnp.array([10.0, 1.0])}
     # step 0: d = min(0.999, 1 / 10) = 0.1 -> 0.1 * 0 + 0.9 * 10 = 9
-    np.testing.assert_allclose(training.ema_update(ema, params, 0, 0.999)["w"], [9.0, 1.0])
+    np.testing.assert_allclose(step_lib.ema_update(ema, params, 0, 0.999)["w"], [9.0, 1.0])
     # late: d = decay
-    np.testing.assert_allclose(training.ema_update(ema, params, 10**6, 0.99)["w"], [0.1, 1.0],
+    np.testing.assert_allclose(step_lib.ema_update(ema, params, 10**6, 0.99)["w"], [0.1, 1.0],
                                rtol=1e-5)

@@ -6,7 +6,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from stereodiff_jax import inference, training
+from stereodiff_jax import inference
+from stereodiff_jax import train_step as step_lib
 from stereodiff_jax.config_utils import load_config, model_config
 from stereodiff_jax.models.stereodiffuer import StereoDiffuer, StereoOutputs
 
@@ -45,11 +46,11 @@ def fit(config, batch):
     """40 Adam steps on one fixed pair through a step that may be traced only once."""
     config = config.copy_and_resolve_references()
     config.train.num_steps = 40  # the cosine schedule spans the fixture's 40 steps
-    settings = training.StepSettings.from_config(config)
-    state = training.create_train_state(config, jax.random.PRNGKey(0))
+    settings = step_lib.StepSettings.from_config(config)
+    state = step_lib.create_train_state(config, jax.random.PRNGKey(0))
 
     def step_fn(state, batch, key):
-        return training.train_step(state, batch, key, settings=settings)
+        return step_lib.train_step(state, batch, key, settings=settings)
 
     step = jax.jit(chex.assert_max_traces(step_fn, n=1), donate_argnums=(0,))
     losses = []
@@ -91,8 +92,8 @@ def test_gradient_reaches_every_parameter(config, batch, fit):
     # At initialisation the zero-initialised last U-Net conv blocks the refinement's gradient
     # by design (residual parameterisation); after a few steps every parameter must get one.
     state, _, _ = fit
-    settings = training.StepSettings.from_config(config)
-    grads = jax.jit(jax.grad(lambda p: training.compute_loss(
+    settings = step_lib.StepSettings.from_config(config)
+    grads = jax.jit(jax.grad(lambda p: step_lib.compute_loss(
         p, state.batch_stats, batch, jax.random.PRNGKey(3), settings)[0]))(state.params)
     flat = jax.tree_util.tree_flatten_with_path(grads)[0]
     dead = [jax.tree_util.keystr(path) for path, g in flat if not np.any(np.asarray(g) != 0)]
@@ -116,6 +117,65 @@ def test_predict_any_size_and_residual_start(config):
     assert (pred.confidence > 0).all() and (pred.confidence <= 1).all()
     with pytest.raises(ValueError, match="stereo pair shapes differ"):
         inference.predict(variables, left, right[:, :-1], config=config)
+    # the compiled program's memory estimate is checked before it runs (same program, cached)
+    with pytest.raises(inference.InputTooLargeError,
+                       match=r"a 203 x 101 pair \(padded 256 x 128\) needs about .* over the "
+                             r"budget of 0\.0 MiB"):
+        inference.predict(variables, left, right, config=config, num_steps=4, memory_budget=1)
+
+
+def test_k_samples_one_program_one_stereo_pass(config, fit, monkeypatch):
+    """K samplers share one stereo pass and one scan; equal seeds give zero spread; K = 1
+    is the single prediction bit for bit."""
+    from stereodiff_jax.models import stereodiffuer
+
+    state, _, _ = fit
+    variables = {"params": state.params, "batch_stats": state.batch_stats}
+    l, r, _ = _pair()
+    one = inference.predict(variables, l, r, config=config, num_steps=2)
+    np.testing.assert_array_equal(one.samples_std, 0.0)
+    n0 = len(inference._compiled)
+    k4 = inference.predict(variables, l, r, config=config, num_steps=2, num_samples=4)
+    again = inference.predict(variables, l, r, config=config, num_steps=2, num_samples=4)
+    assert len(inference._compiled) == n0 + 1  # one program for K = 4, compiled once
+    np.testing.assert_array_equal(k4.refined, again.refined)
+    sd = k4.samples_std
+    assert sd.shape == (H, W) and np.isfinite(sd).all() and (sd >= 0).all()
+    assert sd.max() > 1e-3  # the fitted U-Net listens to its start noise
+    key = jax.random.PRNGKey(int(config.diffusion.eval_seed))
+    same = inference.predict(variables, l, r, config=config, num_steps=2,
+                             keys=jnp.stack([key] * 3))
+    np.testing.assert_allclose(same.samples_std, 0.0, atol=1e-5)
+    np.testing.assert_allclose(same.refined, one.refined, atol=1e-5)
+    np.testing.assert_array_equal(k4.initial, one.initial)
+
+    calls = []
+    real = stereodiffuer.combined_volume
+    monkeypatch.setattr(stereodiffuer, "combined_volume",
+                        lambda *a, **k: calls.append(1) or real(*a, **k))
+    ss = inference.SamplerSettings.from_config(config, 2)
+    x = jnp.zeros((1, H, W, 3))
+    counts = {}
+    for K in (1, 5):
+        calls.clear()
+        jaxpr = jax.make_jaxpr(lambda v: inference.predict_padded(
+            v, x, x, inference.sample_keys(key, K), settings=ss))(variables)
+        counts[K] = (len(calls), str(jaxpr).count(" scan["))
+    assert counts[1] == counts[5] and counts[1][0] > 0 and counts[1][1] == 1
+
+
+@pytest.mark.parametrize("image, message", [
+    (np.zeros((8, 8, 3), np.float32) + 0.5, r"dtype float32 with values in \[0\.5, 0\.5\]: scale"),
+    (np.zeros((8, 8, 3), np.uint16), r"dtype uint16 .*to_rgb_uint8"),
+    (np.full((8, 8, 3), np.nan, np.float32), r"192 NaN or infinite values"),
+    (np.zeros((8, 8), np.uint8), r"got shape \(8, 8\) \(.*expands grey"),
+    (np.zeros((8, 8, 4), np.uint8), r"got shape \(8, 8, 4\) \(.*drops alpha"),
+    (np.zeros((3, 8, 8, 3), np.uint8), r"got shape \(3, 8, 8, 3\)$"),
+])
+def test_predict_refuses_arrays_that_are_not_rgb_uint8(image, message):
+    with pytest.raises(ValueError, match="left image must be RGB uint8|left image has") as e:
+        inference.prepare_pair(image, image)
+    assert __import__("re").search(message, str(e.value)), str(e.value)
 
 
 def test_predict_after_fitting_refines_toward_ground_truth(config, fit, batch):
@@ -135,18 +195,19 @@ def test_option_variants_trace_with_consistent_shapes(config, batch, overrides):
     c = config.copy_and_resolve_references()
     for k, v in overrides.items():
         c.model[k] = v
-    settings = training.StepSettings.from_config(c)
-    state = jax.eval_shape(lambda k: training.create_train_state(c, k), jax.random.PRNGKey(0))
+    settings = step_lib.StepSettings.from_config(c)
+    state = jax.eval_shape(lambda k: step_lib.create_train_state(c, k), jax.random.PRNGKey(0))
     loss, (metrics, _) = jax.eval_shape(
-        lambda s, b: training.compute_loss(s.params, s.batch_stats, b, jax.random.PRNGKey(0),
+        lambda s, b: step_lib.compute_loss(s.params, s.batch_stats, b, jax.random.PRNGKey(0),
                                            settings), state, batch)
     assert loss.shape == () and metrics["epe_init"].shape == ()
     ss = inference.SamplerSettings.from_config(c, 2)
     x = jnp.zeros((1, H, W, 3))
-    refined, initial, conf = jax.eval_shape(
-        lambda v: inference.predict_padded(v, x, x, jax.random.PRNGKey(0), settings=ss),
+    refined, initial, conf, spread = jax.eval_shape(
+        lambda v: inference.predict_padded(v, x, x, inference.sample_keys(
+            jax.random.PRNGKey(0), 3), settings=ss),
         {"params": state.params, "batch_stats": state.batch_stats})
-    assert refined.shape == initial.shape == conf.shape == (1, H, W)
+    assert refined.shape == initial.shape == conf.shape == spread.shape == (1, H, W)
 
 
 def test_lax_and_fast_conv_forms_give_the_same_network(config):
@@ -165,8 +226,8 @@ def test_lax_and_fast_conv_forms_give_the_same_network(config):
 def _denoiser(config, variables, batch):
     cfg = model_config(config)
     model = StereoDiffuer(cfg)
-    left = training.normalize_images(batch["left"])
-    right = training.normalize_images(batch["right"])
+    left = step_lib.normalize_images(batch["left"])
+    right = step_lib.normalize_images(batch["right"])
     cond = jax.jit(lambda v: model.apply(v, left, right).condition[-1])(variables)
 
     @jax.jit
@@ -218,8 +279,8 @@ def test_condition_is_unit_order_at_init_on_a_real_pair(config, scale_by_n, cond
 
     l, r, _ = skimage.data.stereo_motorcycle()
     crop = lambda a: cv2.resize(a, (a.shape[1] // 2, a.shape[0] // 2))[60:188, 40:296]  # noqa
-    left = training.normalize_images(jnp.asarray(crop(l)[None]))
-    right = training.normalize_images(jnp.asarray(crop(r)[None]))
+    left = step_lib.normalize_images(jnp.asarray(crop(l)[None]))
+    right = step_lib.normalize_images(jnp.asarray(crop(r)[None]))
     c = config.copy_and_resolve_references()
     c.model.sap_scale_by_n, c.model.cond_norm = scale_by_n, cond_norm
     med_std, max_abs = _condition_stats(c, left, right)

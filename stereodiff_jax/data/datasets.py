@@ -62,6 +62,14 @@ def _need_file(path: str, what: str) -> str:
     return path
 
 
+def _check_size(mask: np.ndarray, image: np.ndarray, mask_path: str, image_path: str,
+                what: str) -> None:
+    if mask.shape[:2] != image.shape[:2]:
+        raise io.StereoIOError(f"{mask_path}: {what} is {mask.shape[1]} x {mask.shape[0]}, but "
+                               f"the image {image_path} is {image.shape[1]} x {image.shape[0]} "
+                               f"(width x height)")
+
+
 class StereoDataset:
     """A list of samples with a loader; indexable, so it can feed a grain MapDataset."""
 
@@ -109,12 +117,14 @@ class StereoDataset:
                 if m is None:
                     raise io.StereoIOError(f"{s.noc}: not a readable mask image")
                 noc = (m if m.ndim == 2 else m[..., 0]) == 255
+            _check_size(noc, left, s.noc, s.left, "mask")
             out["noc"] = noc & out.get("valid", True)
         if s.obj_map is not None:
             m = cv2.imdecode(np.fromfile(s.obj_map, np.uint8), cv2.IMREAD_UNCHANGED)
             if m is None:
                 raise io.StereoIOError(f"{s.obj_map}: not a readable object map")
             out["obj_map"] = m if m.ndim == 2 else m[..., 0]
+            _check_size(out["obj_map"], left, s.obj_map, s.left, "object map")
         if s.calib is not None:
             cal = io.read_calib(s.calib)
             if "ndisp" in cal:

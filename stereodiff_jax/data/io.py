@@ -209,6 +209,53 @@ def to_rgb_uint8(img: np.ndarray, name: str = "<array>", *, bgr: bool = False) -
     return np.ascontiguousarray(a)
 
 
+def _jpeg_end(data: bytes):
+    """Offset just past the JPEG's end-of-image marker, or None when it is truncated.
+
+    Walks the marker segments from SOI; entropy-coded data after each SOS is skipped to the
+    next marker that is not a stuffed byte (FF 00), a restart marker (FF D0-D7) or fill
+    (FF FF). Bytes after EOI (appended by some phones and editors) are not looked at.
+    """
+    n = len(data)
+    if n < 4 or data[0] != 0xFF or data[1] != 0xD8:
+        return None
+    i = 2
+    while i < n:
+        if data[i] != 0xFF:
+            return None  # not at a marker: corrupt
+        while i < n and data[i] == 0xFF:
+            i += 1
+        if i >= n:
+            return None
+        m = data[i]
+        i += 1
+        if m == 0xD9:
+            return i
+        if m == 0x01 or 0xD0 <= m <= 0xD7:
+            continue  # standalone markers
+        if i + 2 > n:
+            return None
+        length = (data[i] << 8) | data[i + 1]
+        if length < 2:
+            return None
+        i += length
+        if m == 0xDA:  # start of scan: skip the entropy-coded data
+            while True:
+                j = data.find(b"\xff", i)
+                if j < 0 or j + 1 >= n:
+                    return None
+                nxt = data[j + 1]
+                if nxt == 0x00 or 0xD0 <= nxt <= 0xD7:
+                    i = j + 2
+                    continue
+                if nxt == 0xFF:
+                    i = j + 1
+                    continue
+                i = j
+                break
+    return None
+
+
 def read_image(path: PathLike) -> np.ndarray:
     """Reads an image file as RGB uint8 [H, W, 3].
 
@@ -221,8 +268,12 @@ def read_image(path: PathLike) -> np.ndarray:
         raise StereoIOError(f"{name}: empty file")
     if data[:8] == b"\x89PNG\r\n\x1a\n" and b"IEND" not in data[-12:]:
         raise StereoIOError(f"{name}: truncated PNG (no IEND chunk at the end)")
-    if data[:2] == b"\xff\xd8" and b"\xff\xd9" not in data[-4:]:
-        raise StereoIOError(f"{name}: truncated JPEG (no end-of-image marker)")
+    if data[:2] == b"\xff\xd8":
+        end = _jpeg_end(data)
+        if end is None:
+            raise StereoIOError(f"{name}: truncated JPEG (no end-of-image marker)")
+        if end < len(data):  # bytes after the image (some phones append data there)
+            data = data[:end]
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise StereoIOError(f"{name}: not a readable image")

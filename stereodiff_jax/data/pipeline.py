@@ -4,13 +4,17 @@ Source: any random-access sequence of sample dicts (`datasets.StereoDataset`,
 `synthetic.SyntheticStereo`, a packed tfds data source via `tfds_pack.PackedSource`).
 Operations: a seeded random crop of the config's size taken at the same place in the left
 image, the right image and the disparity (the only augmentation, as in GwcNet), then
-fixed-shape batches (drop_remainder). Shuffling is by seed; each JAX process reads its own
-shard (`ShardByJaxProcess`); the iterator state (`get_state` / `set_state`) is saved with
-every checkpoint, so a resumed run sees exactly the batches an uninterrupted one would.
+fixed-shape batches (drop_remainder). Shuffling is by seed over ONE global stream of
+examples (`GlobalOrderSampler`): with P processes and a per-process batch b, global batch t
+is stream positions [t b P, (t + 1) b P) whatever P is, and each position's crop is seeded
+by the position, so 1 process and P processes train on the same global batches. The
+iterator state (`get_state` / `set_state`, one per process) is saved with every
+checkpoint, so a resumed run sees exactly the batches an uninterrupted one would.
 """
 
 from __future__ import annotations
 
+import sys
 from typing import Optional, Sequence
 
 import grain
@@ -51,6 +55,46 @@ class RandomCrop(grain.transforms.RandomMap):
         return random_crop(element, self.crop, rng)
 
 
+class GlobalOrderSampler:
+    """A shuffled, repeating stream of record keys that does not depend on the process count.
+
+    grain's `IndexSampler` shards the records first and shuffles each shard, so the data a
+    run sees changes with the number of processes. Here the permutation (one per epoch, by
+    `seed`) is over all records, and the data loader asks process p of P for the stream
+    positions p, p + P, p + 2P, ... (its `shard_options`), so P processes with per-process
+    batch b read exactly the positions one process with batch b P reads. The crop of a
+    position is seeded by `seed + position`, as `IndexSampler` does; with one process the
+    stream equals `IndexSampler(shuffle=True, seed=seed)`'s.
+    """
+
+    def __init__(self, num_records: int, *, seed: int,
+                 shard_options: grain.sharding.ShardOptions, num_epochs: Optional[int] = None):
+        if num_records < 1:
+            raise ValueError(f"GlobalOrderSampler needs at least one record, got {num_records}")
+        self._num_records = int(num_records)
+        self._seed = int(seed)
+        self._shard_options = shard_options  # read by grain.DataLoader
+        self._num_epochs = num_epochs
+        self._max_index = None if num_epochs is None else int(num_epochs) * self._num_records
+        self._keys = grain.MapDataset.range(self._num_records).shuffle(seed=self._seed)
+
+    def __len__(self) -> int:
+        return sys.maxsize if self._max_index is None else self._max_index
+
+    def __repr__(self) -> str:
+        # Stored with the iterator state and compared on restore: it names the shard, so a
+        # process cannot restore another process's position.
+        return (f"GlobalOrderSampler(num_records={self._num_records}, seed={self._seed}, "
+                f"shard_options={self._shard_options!r}, num_epochs={self._num_epochs})")
+
+    def __getitem__(self, index: int) -> grain.RecordMetadata:
+        if index < 0 or (self._max_index is not None and index >= self._max_index):
+            raise IndexError(f"stream position {index} outside [0, {self._max_index})")
+        rng = np.random.Generator(np.random.Philox(key=self._seed + int(index)))
+        return grain.RecordMetadata(index=int(index), record_key=int(self._keys[int(index)]),
+                                    rng=rng)
+
+
 def make_train_loader(
     source,
     *,
@@ -60,15 +104,20 @@ def make_train_loader(
     worker_count: int = 0,
     num_epochs: Optional[int] = None,
     shard_by_process: bool = True,
+    shard: Optional[grain.sharding.ShardOptions] = None,
 ) -> grain.DataLoader:
-    """A shuffled, cropped, batched loader over `source` (per-process batch `batch_size`)."""
+    """A shuffled, cropped, batched loader over `source` (per-process batch `batch_size`).
+
+    shard: this loader's part of the global stream; by default this JAX process's
+    (`ShardByJaxProcess`), or none with `shard_by_process=False`.
+    """
     if len(source) < 1:
         raise ValueError("the training source is empty")
-    shard = (grain.sharding.ShardByJaxProcess(drop_remainder=True) if shard_by_process
-             else grain.sharding.NoSharding())
-    sampler = grain.samplers.IndexSampler(
-        num_records=len(source), shard_options=shard, shuffle=True, num_epochs=num_epochs,
-        seed=int(seed))
+    if shard is None:
+        shard = (grain.sharding.ShardByJaxProcess(drop_remainder=True) if shard_by_process
+                 else grain.sharding.NoSharding())
+    sampler = GlobalOrderSampler(len(source), seed=int(seed), shard_options=shard,
+                                 num_epochs=num_epochs)
     return grain.DataLoader(
         data_source=source,
         sampler=sampler,

@@ -280,6 +280,11 @@ def train_step(state: TrainState, batch: dict, key: jax.Array, *, settings: Step
     metrics = dict(metrics)
     metrics["grad_norm"] = optax.tree.norm(grads)
     metrics["lr"] = state.opt_state.hyperparams["learning_rate"]
+    # One flag for the loop to carry on the device (no host sync per step): the loss, the
+    # gradients and every array that a checkpoint would write are finite.
+    saved = (new_state.params, new_state.batch_stats, new_state.ema_params)
+    metrics["finite"] = (jnp.isfinite(loss) & jnp.isfinite(metrics["grad_norm"])
+                         & jnp.isfinite(optax.tree.norm(saved)))
     return new_state, metrics
 
 

@@ -6,12 +6,18 @@ One code path for 1 CPU, N (simulated) CPU devices, many GPUs and many hosts:
   (BatchNorm sees global-batch statistics without extra code);
 - each process loads `global_batch / process_count` examples (its grain shard) and the
   global batch is assembled with `jax.make_array_from_process_local_data`;
-- every process takes part in orbax saves and restores; only process 0 logs.
+- every process takes part in orbax saves and restores; only process 0 logs and writes
+  `config.json`, so with several hosts the workdir must be on a filesystem all of them
+  see (checked at start-up: a process that cannot see process 0's `config.json` stops
+  with an error saying so).
 
-Crash safety: checkpoints (state + config + data-iterator state) are written atomically by
-orbax; `--workdir` of an interrupted run resumes from its latest checkpoint and continues
-with the same batches, so the result equals an uninterrupted run. A non-finite loss stops
-the run before anything is saved.
+Crash safety: checkpoints (state + config + one data-iterator state per process) are written
+atomically by orbax; `--workdir` of an interrupted run resumes from its latest checkpoint and
+continues with the same batches, so the result equals an uninterrupted run (steps re-run
+after the resume replace their `metrics.jsonl` lines). Every step computes a finite flag
+(loss, gradients, the new state) that stays on the device; it is read at each log and
+checkpoint step, so a non-finite state is never saved. A failing save stops the run with
+`CheckpointSaveError`, leaving the previous checkpoint intact.
 """
 
 from __future__ import annotations
@@ -23,13 +29,19 @@ import time
 from typing import Callable, Optional
 
 import jax
+import jax.numpy as jnp
 import ml_collections
 import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from stereodiff_jax import training
-from stereodiff_jax.checkpoint import Checkpointer, check_compatible, restore_variables
+from stereodiff_jax import train_step as step_lib
+from stereodiff_jax.checkpoint import (
+    Checkpointer,
+    CheckpointSaveError,
+    check_compatible,
+    restore_variables,
+)
 from stereodiff_jax.data import datasets, pipeline
 from stereodiff_jax.data.synthetic import SyntheticStereo
 
@@ -90,7 +102,7 @@ class ConcatSource:
 
 @dataclasses.dataclass
 class RunResult:
-    state: training.TrainState
+    state: step_lib.TrainState
     step: int
     last_metrics: dict
 
@@ -109,11 +121,56 @@ def _log(path: str, record: dict) -> None:
         f.write(json.dumps(record) + "\n")
 
 
+def _drop_log_after(path: str, step: int) -> None:
+    """Removes the `metrics.jsonl` lines of steps after `step` (a resume re-runs them)."""
+    if not os.path.exists(path):
+        return
+    with open(path) as f:
+        lines = f.readlines()
+    keep = []
+    for line in lines:
+        try:
+            if int(json.loads(line).get("step", 0)) <= step:
+                keep.append(line)
+        except (ValueError, AttributeError):
+            continue  # a line cut short by the kill
+    if len(keep) != len(lines):
+        tmp = path + ".tmp"
+        with open(tmp, "w") as f:
+            f.writelines(keep)
+        os.replace(tmp, path)
+
+
+def _write_config(workdir: str, config: ml_collections.ConfigDict, is_main: bool) -> None:
+    """Process 0 writes config.json; every process then checks it sees the file."""
+    path = os.path.join(workdir, "config.json")
+    if is_main:
+        tmp = path + ".tmp"
+        with open(tmp, "w") as f:
+            json.dump(config.to_dict(), f, indent=2, default=list)
+        os.replace(tmp, path)
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices("stereodiff_jax: config.json written")
+        if not os.path.exists(path):
+            raise RuntimeError(
+                f"process {jax.process_index()} cannot see {path}, which process 0 wrote: the "
+                f"--workdir of a multi-host run must be on a filesystem shared by all hosts")
+
+
+@jax.jit
+def _track_finite(ok, first_bad, finite, step):
+    """Device-side: ok &= finite, remembering the first step where it failed."""
+    first_bad = jnp.where(ok & ~finite, step, first_bad)
+    return ok & finite, first_bad
+
+
 def validate(state, config, source, max_pairs: int) -> dict:
     """EPE of the initial and refined maps on the first `max_pairs` pairs (predict path)."""
     from stereodiff_jax import inference, metrics
 
-    variables = training.inference_variables(state)
+    variables = step_lib.inference_variables(state)
     acc_i, acc_r = metrics.ErrorAccumulator(), metrics.ErrorAccumulator()
     for i in range(min(max_pairs, len(source))):
         s = source[i]
@@ -127,17 +184,23 @@ def validate(state, config, source, max_pairs: int) -> dict:
             "val_bad3_init": pi["bad_3px"], "val_bad3_refined": pr["bad_3px"]}
 
 
+CRASH_ENV = "STEREODIFF_CRASH_AFTER_STEP"
+
+
 def train(config: ml_collections.ConfigDict, workdir: str, *, progress: bool = True,
           crash_after_step: Optional[int] = None,
-          on_step: Optional[Callable[[int, training.TrainState], bool]] = None) -> RunResult:
+          on_step: Optional[Callable[[int, step_lib.TrainState], bool]] = None) -> RunResult:
     """Trains (or resumes) a run in `workdir`; returns the final state.
 
     on_step: called as on_step(step, state) after every optimiser step (on every process);
     returning True saves a checkpoint at that step and ends the run early (a time budget).
 
     crash_after_step: testing hook; the process exits abruptly (os._exit) right after that
-    step's checkpoint save was started, the way a killed job would.
+    step's checkpoint save was started, the way a killed job would. The environment
+    variable STEREODIFF_CRASH_AFTER_STEP sets it for a `train.py` run (tests only).
     """
+    if crash_after_step is None and os.environ.get(CRASH_ENV):
+        crash_after_step = int(os.environ[CRASH_ENV])
     t_cfg = config.train
     os.makedirs(workdir, exist_ok=True)
     is_main = jax.process_index() == 0
@@ -154,15 +217,13 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, progress: bool = T
     repl = NamedSharding(mesh, P())
     data_sh = NamedSharding(mesh, P("data"))
 
-    settings = training.StepSettings.from_config(config)
+    settings = step_lib.StepSettings.from_config(config)
     key = jax.random.PRNGKey(int(config.seed))
     init_key, step_key = jax.random.split(key)
     ckpt = Checkpointer(os.path.join(workdir, "checkpoints"),
                         max_to_keep=int(t_cfg.keep_checkpoints))
-    with open(os.path.join(workdir, "config.json"), "w") as f:
-        json.dump(config.to_dict(), f, indent=2, default=list)
 
-    abstract = jax.eval_shape(lambda k: training.create_train_state(config, k), init_key)
+    abstract = jax.eval_shape(lambda k: step_lib.create_train_state(config, k), init_key)
     abstract = jax.tree_util.tree_map(
         lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=repl), abstract)
     data_state = None
@@ -173,7 +234,7 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, progress: bool = T
             print(f"resuming from {ckpt.directory}/{start}", flush=True)
     else:
         start = 0
-        state = jax.device_put(training.create_train_state(config, init_key), repl)
+        state = jax.device_put(step_lib.create_train_state(config, init_key), repl)
         if t_cfg.init_from:
             variables, saved = restore_variables(t_cfg.init_from)
             check_compatible(saved.to_dict(), config.to_dict(), t_cfg.init_from)
@@ -181,6 +242,12 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, progress: bool = T
                                   batch_stats=jax.device_put(variables["batch_stats"], repl))
             if is_main:
                 print(f"initialised from {t_cfg.init_from}", flush=True)
+    # Only now that a resumed checkpoint or init_from was accepted: a refused restore leaves
+    # the workdir's config.json as the run that wrote it left it.
+    _write_config(workdir, config, is_main)
+    log_path = os.path.join(workdir, "metrics.jsonl")
+    if is_main:
+        _drop_log_after(log_path, start)
 
     source = build_source(config, "train")
     loader = pipeline.make_train_loader(source, batch_size=local_batch, crop=t_cfg.crop_size,
@@ -192,11 +259,10 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, progress: bool = T
     val_source = build_source(config, "val") if int(config.data.val_size) > 0 else None
 
     step_fn = jax.jit(
-        lambda s, b, k: training.train_step(s, b, k, settings=settings),
+        lambda s, b, k: step_lib.train_step(s, b, k, settings=settings),
         in_shardings=(repl, data_sh, repl), out_shardings=(repl, repl), donate_argnums=(0,))
 
     num_steps = int(t_cfg.num_steps)
-    log_path = os.path.join(workdir, "metrics.jsonl")
     bar = None
     if progress and is_main:
         from tqdm import tqdm
@@ -205,11 +271,15 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, progress: bool = T
     metrics = {}
     t_last, n_last = time.perf_counter(), start
     step = start
+    ok = jax.device_put(jnp.asarray(True), repl)
+    first_bad = jax.device_put(jnp.asarray(-1, jnp.int32), repl)
+    failed = False
     try:
         while step < num_steps:
             batch = _to_global(next(it), data_sh)
             state, metrics = step_fn(state, batch, step_key)
             step += 1
+            ok, first_bad = _track_finite(ok, first_bad, metrics["finite"], step)
             if bar is not None:
                 bar.update(1)
             stop = bool(on_step(step, state)) if on_step is not None else False
@@ -217,11 +287,13 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, progress: bool = T
             do_ckpt = step % int(t_cfg.checkpoint_every_steps) == 0 or step == num_steps or stop
             if do_log or do_ckpt:
                 host = {k: float(v) for k, v in jax.device_get(metrics).items()}
-                if not (np.isfinite(host["loss"]) and np.isfinite(host["grad_norm"])):
+                if not bool(jax.device_get(ok)):
+                    bad = int(jax.device_get(first_bad))
                     raise TrainingDiverged(
-                        f"non-finite loss {host['loss']} (grad norm {host['grad_norm']}) at "
-                        f"step {step}; nothing was saved after the last checkpoint "
-                        f"({ckpt.latest_step()}). Lower the learning rate or check the data.")
+                        f"non-finite loss, gradients or parameters at step {bad} (loss now "
+                        f"{host['loss']}, grad norm {host['grad_norm']}); nothing was saved "
+                        f"after the last checkpoint ({ckpt.latest_complete_step()}). Lower the "
+                        f"learning rate or check the data.")
                 now = time.perf_counter()
                 host["step"] = step
                 host["pairs_per_s"] = (step - n_last) * global_batch / max(now - t_last, 1e-9)
@@ -243,10 +315,18 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, progress: bool = T
                     _log(log_path, rec)
             if stop:
                 break
+    except BaseException:
+        failed = True
+        raise
     finally:
-        ckpt.wait()
-        ckpt.close()
-        if bar is not None:
-            bar.close()
+        try:
+            ckpt.wait()  # raises CheckpointSaveError when the last async save failed
+        except CheckpointSaveError:
+            if not failed:
+                raise  # otherwise the first error is the one the user needs
+        finally:
+            ckpt.close()
+            if bar is not None:
+                bar.close()
     return RunResult(state=state, step=step, last_metrics=metrics)
 

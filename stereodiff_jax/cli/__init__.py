@@ -1,0 +1,1 @@
+"""Command-line tools: `stereodiff-train` / `train.py` and `stereodiff-evaluate` / `evaluate.py`."""

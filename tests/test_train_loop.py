@@ -1,0 +1,363 @@
+"""Training runs: resume after a kill, refusing other configs, NaN stop, 1 vs 2 devices."""
+
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from stereodiff_jax import train_step as step_lib
+from stereodiff_jax.checkpoint import (
+    Checkpointer,
+    CheckpointReadError,
+    ConfigMismatchError,
+    restore_variables,
+)
+from stereodiff_jax.config_utils import load_config
+from stereodiff_jax.train_loop import TrainingDiverged, train
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+COMMON = ["--config.train.num_steps=6", "--config.train.checkpoint_every_steps=2",
+          "--config.train.log_every_steps=2", "--config.data.val_size=0",
+          "--config.train.batch_size=2"]
+TRAIN_TOOL = os.path.join(os.path.dirname(sys.executable), "stereodiff-train")
+EVALUATE_TOOL = os.path.join(os.path.dirname(sys.executable), "stereodiff-evaluate")
+
+
+@pytest.fixture(scope="module")
+def compile_cache(tmp_path_factory):
+    """One XLA compilation cache for this module's subprocesses: a program compiled by one
+    training process is loaded, not recompiled, by the next one with the same shapes."""
+    return str(tmp_path_factory.mktemp("xla_cache"))
+
+
+def _env(cache, **extra):
+    env = dict(os.environ, JAX_DISABLE_MOST_OPTIMIZATIONS="1", TF_CPP_MIN_LOG_LEVEL="3",
+               JAX_COMPILATION_CACHE_DIR=cache, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+               JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
+    env.pop("STEREODIFF_CRASH_AFTER_STEP", None)
+    env.update(extra)
+    return env
+
+
+def _train_cli(workdir, cache, *extra, devices=2, crash_after=None, cwd=REPO):
+    """train.py in one process with `devices` simulated CPU devices."""
+    env = _env(cache, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
+    if crash_after is not None:
+        env["STEREODIFF_CRASH_AFTER_STEP"] = str(crash_after)
+    return subprocess.run(
+        [sys.executable, os.path.join(REPO, "train.py"), f"--config={REPO}/configs/smoke.py",
+         f"--workdir={workdir}", *COMMON, *extra],
+        cwd=cwd, env=env, capture_output=True, text=True, timeout=600)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _train_two_processes(workdir, cache, cwd, crash_after=None, timeout=420):
+    """`stereodiff-train --distributed` as two processes of one CPU device each, on
+    loopback; both are killed if either fails or the time runs out."""
+    port = _free_port()
+    env = _env(cache, XLA_FLAGS="--xla_force_host_platform_device_count=1")
+    if crash_after is not None:
+        env["STEREODIFF_CRASH_AFTER_STEP"] = str(crash_after)
+    procs = [subprocess.Popen(
+        [TRAIN_TOOL, "--config", "smoke", f"--workdir={workdir}", *COMMON, "--distributed",
+         f"--coordinator=127.0.0.1:{port}", "--num_processes=2", f"--process_id={i}"],
+        cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        for i in range(2)]
+    try:
+        outs = [p.communicate(timeout=timeout)[0] for p in procs]
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    return [p.returncode for p in procs], outs
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory, compile_cache):
+    """One uninterrupted single-process run on 2 simulated devices, and the same run as two
+    processes (one device each) killed after step 4's checkpoint and resumed on two."""
+    base = tmp_path_factory.mktemp("runs")
+    full = _train_cli(base / "full", compile_cache)
+    assert full.returncode == 0, full.stderr[-3000:]
+    elsewhere = tmp_path_factory.mktemp("elsewhere")  # the tool finds its configs anywhere
+    codes, outs = _train_two_processes(base / "multi", compile_cache, elsewhere, crash_after=4)
+    assert codes[0] == 17, outs[0][-3000:]  # process 0 died abruptly after step 4
+    assert codes[1] != 0, outs[1][-3000:]
+    ckdir = base / "multi" / "checkpoints"
+    steps_at_kill = sorted(int(n) for n in os.listdir(ckdir) if n.isdigit())
+    # a leftover of an interrupted save, to be removed when the run starts again
+    (ckdir / "9.orbax-checkpoint-tmp").mkdir(exist_ok=True)
+    (ckdir / "9.orbax-checkpoint-tmp" / "partial").write_text("x")
+    codes, outs = _train_two_processes(base / "multi", compile_cache, elsewhere)
+    assert codes == [0, 0], outs[0][-3000:] + outs[1][-3000:]
+    return base, steps_at_kill, outs[0]
+
+
+def test_two_processes_killed_and_resumed_equal_one_process(runs):
+    """Two processes, killed after a checkpoint and resumed on two, end with the parameters
+    of an uninterrupted single-process run on two devices: same global batches, same steps."""
+    base, steps_at_kill, log = runs
+    assert steps_at_kill and max(steps_at_kill) < 6  # the kill really was in the middle
+    assert "resuming from" in log
+    assert not (base / "multi" / "checkpoints" / "9.orbax-checkpoint-tmp").exists()
+    va, ca = restore_variables(str(base / "full"))
+    vb, cb = restore_variables(str(base / "multi"))
+    assert ca.to_dict() == cb.to_dict()
+    la, lb = jax.tree_util.tree_leaves(va), jax.tree_util.tree_leaves(vb)
+    assert len(la) == len(lb)
+    for a, b in zip(la, lb):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-7)
+    for run in ("full", "multi"):  # steps re-run after the resume are logged once
+        lines = (base / run / "metrics.jsonl").read_text().splitlines()
+        assert [json.loads(x)["step"] for x in lines] == [2, 4, 6], run
+        assert '"pairs_per_s"' in lines[0] and '"finite": 1.0' in lines[0]
+    with open(base / "multi" / "config.json") as f:
+        assert json.load(f)["name"] == "smoke"
+
+
+def test_shared_workdir_is_checked(tmp_path, monkeypatch):
+    """A process that cannot see process 0's config.json (no shared filesystem) stops."""
+    from jax.experimental import multihost_utils
+
+    from stereodiff_jax import train_loop
+
+    monkeypatch.setattr(jax, "process_count", lambda: 2)
+    monkeypatch.setattr(jax, "process_index", lambda: 1)
+    monkeypatch.setattr(multihost_utils, "sync_global_devices", lambda name: None)
+    config = load_config(os.path.join(REPO, "configs", "smoke.py"))
+    with pytest.raises(RuntimeError, match="shared by all hosts"):
+        train_loop._write_config(str(tmp_path), config, is_main=False)
+
+
+def test_checkpoint_from_another_config_is_refused(runs):
+    base, _, _ = runs
+    config = load_config(os.path.join(REPO, "configs", "smoke.py"))
+    config.model.gamma_channels = 4
+    config.train.num_steps = 8
+    config.train.batch_size = 2  # two simulated devices in this process
+    before = (base / "full" / "config.json").read_text()
+    with pytest.raises(ConfigMismatchError, match=r"model\.gamma_channels: checkpoint 8 != config 4"):
+        train(config, str(base / "full"), progress=False)
+    assert (base / "full" / "config.json").read_text() == before  # not overwritten first
+
+
+def _make_read_only(folder):
+    """chmod 555, or (as root, which ignores modes) the immutable attribute; skips when the
+    filesystem allows neither."""
+    def writable():
+        probe = os.path.join(folder, ".probe")
+        try:
+            with open(probe, "w"):
+                pass
+        except OSError:
+            return False
+        os.remove(probe)
+        return True
+
+    os.chmod(folder, 0o555)
+    if writable():
+        subprocess.run(["chattr", "+i", str(folder)], capture_output=True)
+        if writable():
+            _undo_read_only(folder)
+            pytest.skip("cannot make a folder read-only on this filesystem")
+
+
+def _undo_read_only(folder):
+    subprocess.run(["chattr", "-i", str(folder)], capture_output=True)
+    os.chmod(folder, 0o755)
+
+
+def test_failing_save_stops_with_a_clear_error_and_keeps_the_last_checkpoint(runs, tmp_path,
+                                                                             compile_cache):
+    base, _, _ = runs
+    work = tmp_path / "run"
+    shutil.copytree(base / "full", work)
+    shutil.rmtree(work / "checkpoints" / "6")  # resumes at 4; the save at 6 must fail
+    _make_read_only(work / "checkpoints")
+    try:
+        r = _train_cli(work, compile_cache)
+    finally:
+        _undo_read_only(work / "checkpoints")
+    assert r.returncode != 0
+    tail = r.stderr[-1500:]
+    assert "CheckpointSaveError" in tail and "could not write checkpoint step 6" in tail, tail
+    assert "last complete checkpoint is step 4" in tail, tail
+    assert sorted(Checkpointer(str(work / "checkpoints"), read_only=True).all_steps()) == [2, 4]
+    v4, _ = restore_variables(str(work))
+    vf, _ = restore_variables(str(base / "full" / "checkpoints" / "4"))  # a step's folder
+    for a, b in zip(jax.tree_util.tree_leaves(v4), jax.tree_util.tree_leaves(vf)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+# orbax's reader leaves an asyncio callback behind after the failed read; harmless
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+def test_corrupt_and_empty_checkpoints_name_the_folder_and_step(runs, tmp_path):
+    base, _, _ = runs
+    work = tmp_path / "run"
+    shutil.copytree(base / "full", work)
+    state_dir = work / "checkpoints" / "6" / "state"
+    files = sorted((p for p in state_dir.rglob("*") if p.is_file()), key=lambda p: p.stat().st_size)
+    biggest = files[-1]
+    biggest.write_bytes(biggest.read_bytes()[: biggest.stat().st_size // 3])  # truncated
+    with pytest.raises(CheckpointReadError, match=r"(?s)checkpoint step 6 in .*run/checkpoints"
+                                                  r" cannot be read.*previous step is 4"):
+        restore_variables(str(work))
+    v, _ = restore_variables(str(work), fallback=True)
+    v4, _ = restore_variables(str(base / "full"), step=4)
+    for a, b in zip(jax.tree_util.tree_leaves(v), jax.tree_util.tree_leaves(v4)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(FileNotFoundError, match=r"no checkpoint in .*empty"):
+        restore_variables(str(tmp_path / "empty"))
+    with pytest.raises(FileNotFoundError, match=r"no step 5 .* holds steps \[2, 4, 6\]"):
+        restore_variables(str(base / "full"), step=5)
+
+
+def test_evaluate_tool_on_a_trained_step_folder(runs, tmp_path):
+    """`stereodiff-evaluate --checkpoint <workdir>/checkpoints/6` on one's own pair, from a
+    folder that is not the repository."""
+    base, _, _ = runs
+    rng = np.random.default_rng(3)
+    img = rng.integers(0, 256, (70, 130, 3), np.uint8)
+    from stereodiff_jax.data import io
+
+    io.write_image(tmp_path / "l.png", img)
+    io.write_image(tmp_path / "r.png", np.roll(img, -4, axis=1))
+    r = subprocess.run([EVALUATE_TOOL, "--checkpoint", str(base / "full" / "checkpoints" / "6"),
+                        "--left", "l.png", "--right", "r.png", "--steps", "2", "--out", "out"],
+                       cwd=tmp_path, env=_env(str(tmp_path / "cache")), capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    d = io.read_pfm(tmp_path / "out" / "disparity.pfm")
+    assert d.shape == (70, 130) and np.isfinite(d).all()
+
+
+def test_non_finite_state_stops_without_saving(runs, tmp_path, compile_cache):
+    """A NaN that appears at step 1 is caught at the first log / checkpoint step (2) by the
+    flag the step carries on the device, and nothing is saved. (The NaN comes from the
+    initial weights, so the compiled program is the cached one of the runs above.)"""
+    from stereodiff_jax import weights
+
+    base, _, _ = runs
+    init = tmp_path / "nan_init"
+    weights.main(["--checkpoint", str(base / "full"), "--out", str(init)])
+    arrays = dict(np.load(init / "variables.npz"))
+    name = next(k for k in sorted(arrays) if k.startswith("params/") and arrays[k].ndim == 4)
+    arrays[name] = np.full_like(arrays[name], np.nan)
+    np.savez(init / "variables.npz", **arrays)
+    r = _train_cli(tmp_path / "run", compile_cache, f"--config.train.init_from={init}")
+    assert r.returncode != 0
+    assert "TrainingDiverged: non-finite loss, gradients or parameters at step 1" in r.stderr, \
+        r.stderr[-2000:]
+    ck = tmp_path / "run" / "checkpoints"
+    assert not ck.exists() or not Checkpointer(str(ck), read_only=True).all_steps()
+
+
+def test_one_and_two_devices_give_the_same_loss_and_gradients():
+    assert len(jax.devices()) == 2  # conftest sets two simulated CPU devices
+    config = load_config(os.path.join(REPO, "configs", "smoke.py"))
+    config.train.batch_size = 2
+    settings = step_lib.StepSettings.from_config(config)
+    state = step_lib.create_train_state(config, jax.random.PRNGKey(0))
+    rng = np.random.default_rng(0)
+    batch = {"left": rng.integers(0, 256, (2, 64, 128, 3), dtype=np.uint8),
+             "right": rng.integers(0, 256, (2, 64, 128, 3), dtype=np.uint8),
+             "disp": rng.uniform(1, 40, (2, 64, 128)).astype(np.float32),
+             "valid": np.ones((2, 64, 128), bool)}
+
+    def loss_and_grad(params, stats, batch):
+        return jax.value_and_grad(step_lib.compute_loss, has_aux=True)(
+            params, stats, batch, jax.random.PRNGKey(1), settings)
+
+    (l1, (m1, s1)), g1 = jax.jit(loss_and_grad)(state.params, state.batch_stats, batch)
+    mesh = Mesh(np.array(jax.devices()), ("data",))
+    repl, data = NamedSharding(mesh, P()), NamedSharding(mesh, P("data"))
+    sharded = {k: jax.device_put(v, data) for k, v in batch.items()}
+    (l2, (m2, s2)), g2 = jax.jit(loss_and_grad, in_shardings=(repl, repl, data),
+                                 out_shardings=repl)(
+        jax.device_put(state.params, repl), jax.device_put(state.batch_stats, repl), sharded)
+    assert float(l1) == pytest.approx(float(l2), rel=1e-5)
+    for a, b in zip(jax.tree_util.tree_leaves(g1), jax.tree_util.tree_leaves(g2)):
+        scale = float(jnp.max(jnp.abs(a))) + 1e-6
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-4 * scale, rtol=1e-4)
+    for a, b in zip(jax.tree_util.tree_leaves(s1), jax.tree_util.tree_leaves(s2)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+
+
+def test_shipped_weights_round_trip_and_diagnose(runs, tmp_path):
+    """Inference weights exported from a checkpoint load with restore_variables (same
+    arrays), run evaluate.py --diagnose, and a mismatched file is refused by name."""
+    from stereodiff_jax import weights
+    from stereodiff_jax.cli import evaluate
+
+    base, _, _ = runs
+    out = tmp_path / "w"
+    weights.main(["--checkpoint", str(base / "full"), "--out", str(out), "--info", "data=smoke"])
+    v_ck, c_ck = restore_variables(str(base / "full"))
+    v_w, c_w = restore_variables(str(out))
+    assert c_w.to_dict() == c_ck.to_dict()
+    for a, b in zip(jax.tree_util.tree_leaves(v_ck), jax.tree_util.tree_leaves(v_w)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    with open(out / "info.json") as f:
+        info = __import__("json").load(f)
+    assert info["step"] == 6 and info["data"] == "smoke" and info["num_parameters"] > 0
+
+    full = evaluate.main(["--checkpoint", str(out), "--dataset", "synthetic", "--max_pairs", "1",
+                          "--steps", "2", "--diagnose", "--num_figures", "0", "--no_sgbm",
+                          "--out", str(tmp_path / "eval")])
+    d = full["synthetic"]["diagnostics"]
+    assert [t["index"] for t in d["trajectory_epe"]] == [800, 0]
+    assert d["trajectory_epe"][-1]["epe"] == pytest.approx(d["epe"]["refined"]["all"], rel=1e-5)
+    assert d["epe"]["refined"]["all"] == pytest.approx(full["synthetic"]["refined"]["epe"],
+                                                       rel=1e-4)
+    for t in d["teacher_forced_epe"] + d["sensitivity_y_px"]:
+        assert np.isfinite(list(t.values())).all()
+    assert (tmp_path / "eval" / "report.md").read_text().count("diagnostics") == 1
+
+    data = dict(np.load(out / "variables.npz"))
+    name = sorted(data)[0]
+    data.pop(name)
+    np.savez(out / "variables.npz", **data)
+    with pytest.raises(ValueError, match="missing"):
+        restore_variables(str(out))
+
+
+def test_learning_curve_script_writes_and_resumes(tmp_path, compile_cache):
+    # the training settings of the runs above, so their compiled step is reused
+    env = _env(compile_cache, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    cmd = [sys.executable, os.path.join(REPO, "benchmarks", "learning_curve.py"),
+           "--config", f"{REPO}/configs/smoke.py", "--minutes", "5", "--eval_every_minutes", "5",
+           "--workdir", str(tmp_path / "run"), "--out", str(tmp_path / "curve"),
+           "--eval_pairs", "1", "--datasets", "synthetic"]
+    cmd += [x for a in COMMON for x in ("--set", a.removeprefix("--config."))]
+    first = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
+    assert first.returncode == 0, first.stderr[-3000:]
+    import json
+
+    with open(tmp_path / "curve.json") as f:
+        curve = json.load(f)
+    # one record after the first step (the untrained model) and one at the end
+    assert [r["step"] for r in curve["records"]] == [1, 6]
+    rec = curve["records"][-1]["synthetic"]
+    assert rec["initial"]["all_epe"] > 0 and "edge_epe" in rec["refined"]
+    assert curve["sgbm"]["synthetic"]["all_epe"] > 0
+    assert os.path.getsize(tmp_path / "curve.png") > 1000
+    again = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0, again.stderr[-3000:]
+    with open(tmp_path / "curve.json") as f:
+        assert [r["step"] for r in json.load(f)["records"]] == [1, 6]
