@@ -1,13 +1,13 @@
 """Uncertainty from sampling on the bundled Motorcycle pair: cost of K samples and AUSE.
 
     python benchmarks/uncertainty_cost.py --checkpoint weights/small_synthetic --samples 1,4,8 \
-        --out benchmarks/results/uncertainty_motorcycle
+        --scale 0.5 --out benchmarks/results/uncertainty_motorcycle
 
 1. Times `predict(num_samples=K)` for each K (median of --repeats calls after compilation)
    next to one ordinary prediction measured in the same run, and prints the ratios: the
    stereo part runs once, so K samples cost far less than K predictions.
 2. With the largest K, scores the three uncertainty maps (seed spread, 1 - confidence,
-   |refined - initial|) against the refined map's error: AUSE on EPE and bad-3 and
+   abs(refined - initial)) against the refined map's error: AUSE on EPE and bad-3 and
    Spearman's rho (`stereodiff_jax.uncertainty`), and writes OUT.json, OUT.md, OUT.png
    (left image, error, the three maps) and OUT_sparsification.png.
 """
@@ -42,6 +42,10 @@ def main(argv=None) -> dict:
     ap.add_argument("--samples", default="1,4,8")
     ap.add_argument("--steps", type=int, default=None)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--scale", type=float, default=0.5,
+                    help="resize the pair (and its disparities) by this factor; at 1.0 the "
+                         "small config's U-Net attention over all 1/4-resolution tokens of a "
+                         "768 x 512 pad needs ~2.4 GB per sample")
     ap.add_argument("--out", default="benchmarks/results/uncertainty_motorcycle")
     args = ap.parse_args(argv)
 
@@ -54,6 +58,16 @@ def main(argv=None) -> dict:
     variables, config = restore_variables(args.checkpoint)
     steps = int(args.steps or config.diffusion.num_steps)
     s = datasets.BundledMiddlebury()[0]
+    if args.scale != 1.0:
+        import cv2
+
+        h, w = (int(round(n * args.scale)) for n in s["left"].shape[:2])
+        for k in ("left", "right"):
+            s[k] = cv2.resize(s[k], (w, h), interpolation=cv2.INTER_AREA)
+        # disparities scale with the width; nearest keeps invalid pixels invalid
+        s["disp"] = cv2.resize(s["disp"], (w, h), interpolation=cv2.INTER_NEAREST) * args.scale
+        s["valid"] = cv2.resize(s["valid"].astype(np.uint8), (w, h),
+                                interpolation=cv2.INTER_NEAREST).astype(bool)
     left, right = s["left"], s["right"]
     ks = [int(k) for k in args.samples.split(",") if k]
 
@@ -80,7 +94,8 @@ def main(argv=None) -> dict:
     summary = acc.summary()
     epe = float(err[valid].mean())
     report = {"checkpoint": args.checkpoint, "config": config.get("name", ""),
-              "pair": "Middlebury 2014 Motorcycle (bundled, 741 x 500)", "num_steps": steps,
+              "pair": f"Middlebury 2014 Motorcycle (bundled), {left.shape[1]} x "
+                      f"{left.shape[0]} (scale {args.scale})", "num_steps": steps,
               "samples": kmax, "refined_epe": epe, "cost": cost,
               "device": str(jax.devices()[0].device_kind),
               "uncertainty": {m: {k: v for k, v in r.items() if not k.startswith("curve")}
@@ -88,7 +103,9 @@ def main(argv=None) -> dict:
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     with open(args.out + ".json", "w") as f:
         json.dump(report, f, indent=2)
-    text = uncertainty.format_table(f"Motorcycle, refined EPE {epe:.2f} px", summary, kmax)
+    text = uncertainty.format_table(
+        f"Motorcycle at {left.shape[1]} x {left.shape[0]}, refined EPE {epe:.2f} px", summary,
+        kmax)
     text += ("\n| K samples | s per pair | x one prediction |\n|---|---|---|\n"
              + "".join(f"| {k} | {c['seconds']:.2f} | {c['ratio_to_one_prediction']:.2f} |\n"
                        for k, c in cost.items()))

@@ -97,7 +97,7 @@ def uncertainty_maps(pred: inference.Prediction) -> dict:
     """The three per-pixel uncertainty maps we compare (larger = less sure)."""
     return {"seed spread": pred.samples_std,
             "1 - confidence": 1.0 - pred.confidence,
-            "|refined - initial|": np.abs(pred.refined - pred.initial)}
+            "abs(refined - initial)": np.abs(pred.refined - pred.initial)}
 
 
 def evaluate_source(variables, config, source, *, name: str, num_steps: Optional[int] = None,
@@ -115,7 +115,7 @@ def evaluate_source(variables, config, source, *, name: str, num_steps: Optional
     uncertainty_samples: K > 0 runs K samplers per pair (`predict(num_samples=K)`; the
       refined row is then their mean) and adds "uncertainty": the sparsification / AUSE /
       Spearman summary (`uncertainty.UncertaintyAccumulator`) of three maps: the seed
-      spread, 1 - confidence and |refined - initial|, against the refined map's error.
+      spread, 1 - confidence and abs(refined - initial), against the refined map's error.
     """
     if variables is None:
         if not with_sgbm:

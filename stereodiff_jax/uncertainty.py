@@ -138,7 +138,7 @@ def format_table(name: str, summary: dict, samples: Optional[int] = None) -> str
     """A markdown table of the summary (lower AUSE is better; higher Spearman is better)."""
     k = f", {samples} samples" if samples else ""
     lines = [f"### Uncertainty: {name} ({summary['num_images']} pairs{k})", "",
-             "| uncertainty map | AUSE EPE (px) | AUSE bad-3 (%) | Spearman vs |error| |",
+             "| uncertainty map | AUSE EPE (px) | AUSE bad-3 (%) | Spearman vs abs(error) |",
              "|---|---|---|---|"]
     for m, r in summary["maps"].items():
         lines.append(f"| {m} | {r['ause_epe']:.3f} | {100 * r['ause_bad_3px']:.2f} | "

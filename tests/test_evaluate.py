@@ -117,7 +117,7 @@ def test_uncertainty_outputs_in_dataset_and_own_pair_modes(tmp_path):
                           "--steps", "1", "--num_figures", "0", "--no_sgbm", "--uncertainty", "2",
                           "--out", str(tmp_path / "ds")])
     u = full["synthetic"]["uncertainty"]
-    assert set(u["maps"]) == {"seed spread", "1 - confidence", "|refined - initial|"}
+    assert set(u["maps"]) == {"seed spread", "1 - confidence", "abs(refined - initial)"}
     for r in u["maps"].values():
         assert r["ause_epe"] >= -1e-9 and len(r["curve_epe"]) == 100
     assert "### Uncertainty: synthetic (1 pairs, 2 samples)" in (tmp_path / "ds" / "report.md").read_text()

@@ -63,7 +63,7 @@ def _parse(argv):
     ap.add_argument("--uncertainty", type=_positive_int, default=None, metavar="K",
                     help="run K samplers per pair (one stereo pass): the refined map is their "
                          "mean; dataset mode adds AUSE / sparsification of the seed spread, "
-                         "1 - confidence and |refined - initial|; own-pair mode writes "
+                         "1 - confidence and abs(refined - initial); own-pair mode writes "
                          "uncertainty.pfm (the spread, px) and uncertainty_color.png")
     ap.add_argument("--out", default="runs/eval")
     return ap.parse_args(argv)
