@@ -12,14 +12,15 @@ Loading needs only `jax` and `numpy`, not our model code:
     run = export.load("motorcycle.jaxexport")
     refined, initial, confidence = run(left_u8, right_u8)   # [B, H, W, 3] -> 3 x [B, H, W]
 
-What is exported is predict's core at one padded size (H and W rounded up to multiples of
-64): the stereo part, the condition and the sampler over its static indices,
-with the start noise of `config.diffusion.eval_seed`, so the output equals `predict` /
-`evaluate.py`'s own-pair output for the same pair. The batch size is symbolic; the height
-and width are not (one export per padded size): the cost volume's disparity planes and the
-attention's token count are shapes the program is built around. `load` normalises and pads a pair
-(top and right, reflected) in NumPy exactly as `predict` does, and crops the result, so any pair whose padded size is
-the exported one runs.
+What is exported is predict's core (H and W rounded up to multiples of 64): the stereo
+part, the condition and the sampler over its static indices, with the start noise of
+`config.diffusion.eval_seed`, so the output equals `predict` / `evaluate.py`'s own-pair
+output for the same pair. The batch size is symbolic. Height and width are either fixed
+(--height / --width: one export per padded size, output equal to predict's to float32
+round-off, in practice bit for bit) or symbolic too (neither given: 64 h x 64 w, one
+artifact for every size; XLA then compiles a shape-generic program whose output differs
+from predict's by ~1e-4 px). `load` normalises and pads a pair (top and right, reflected)
+in NumPy exactly as `predict` does, and crops the result.
 """
 
 from __future__ import annotations
@@ -42,11 +43,11 @@ def _padded(n: int) -> int:
     return -(-int(n) // SIZE_MULTIPLE) * SIZE_MULTIPLE
 
 
-def export_predict(variables, config, height: int, width: int, num_steps: int,
-                   platforms: Sequence[str] = ("cpu",)):
+def export_predict(variables, config, height: Optional[int], width: Optional[int],
+                   num_steps: int, platforms: Sequence[str] = ("cpu",)):
     """A `jax.export.Exported` of predict's core for pairs that pad to the size of
-    (height, width). Returns (exported, weights: the flat list of arrays it takes first,
-    metadata dict)."""
+    (height, width), or for any size when both are None (symbolic 64 h x 64 w). Returns
+    (exported, weights: the flat list of arrays it takes first, metadata dict)."""
     import jax
     import jax.numpy as jnp
 
@@ -54,7 +55,9 @@ def export_predict(variables, config, height: int, width: int, num_steps: int,
 
     settings = inference.SamplerSettings.from_config(config, int(num_steps))
     keys = inference.sample_keys(jax.random.PRNGKey(int(config.diffusion.eval_seed)), 1)
-    H, W = _padded(height), _padded(width)
+    if (height is None) != (width is None):
+        raise ValueError("give both height and width, or neither (any size)")
+    any_size = height is None
     leaves, treedef = jax.tree_util.tree_flatten(variables)
 
     def core(weights, left, right):
@@ -66,13 +69,20 @@ def export_predict(variables, config, height: int, width: int, num_steps: int,
                                                              settings=settings)
         return refined, initial, conf
 
-    (b,) = jax.export.symbolic_shape("b")
+    if any_size:
+        b, h, w = jax.export.symbolic_shape("b, h, w")
+        H, W = SIZE_MULTIPLE * h, SIZE_MULTIPLE * w
+    else:
+        (b,) = jax.export.symbolic_shape("b")
+        H, W = _padded(height), _padded(width)
     spec = jax.ShapeDtypeStruct((b, H, W, 3), jnp.float32)
     wspec = [jax.ShapeDtypeStruct(np.shape(x), x.dtype) for x in leaves]
     exported = jax.export.export(jax.jit(core), platforms=tuple(platforms))(wspec, spec, spec)
     weights = [np.asarray(x) for x in leaves]
     meta = {"format": FORMAT_VERSION, "config_name": str(config.get("name", "")),
-            "padded_height": H, "padded_width": W, "height": int(height), "width": int(width),
+            "any_size": any_size,
+            "padded_height": None if any_size else H, "padded_width": None if any_size else W,
+            "height": None if any_size else int(height), "width": None if any_size else int(width),
             "max_disp": int(config.model.max_disp), "num_steps": int(num_steps),
             "indices": [int(i) for i in settings.indices], "start": settings.start,
             "eval_seed": int(config.diffusion.eval_seed), "platforms": list(platforms),
@@ -124,7 +134,8 @@ def load(path: str) -> Callable:
     expected = len(exported.in_avals) - 2
     if len(weights) != expected:
         raise ValueError(f"{wpath} holds {len(weights)} arrays, the program takes {expected}")
-    H, W = int(meta["padded_height"]), int(meta["padded_width"])
+    any_size = bool(meta.get("any_size", False))
+    H, W = (None, None) if any_size else (int(meta["padded_height"]), int(meta["padded_width"]))
 
     def run(left, right):
         arrays = []
@@ -138,7 +149,7 @@ def load(path: str) -> Callable:
         if arrays[0].shape != arrays[1].shape:
             raise ValueError(f"left {arrays[0].shape} and right {arrays[1].shape} differ")
         h, w = arrays[0].shape[1:3]
-        if (_padded(h), _padded(w)) != (H, W):
+        if not any_size and (_padded(h), _padded(w)) != (H, W):
             raise ValueError(
                 f"this export is for pairs that pad to {W} x {H} (width {W - 63}-{W}, height "
                 f"{H - 63}-{H}); got {w} x {h}. Export again with --height {h} --width {w}")
@@ -160,14 +171,18 @@ def main(argv: Optional[Sequence[str]] = None) -> dict:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint", required=True,
                     help="a run's workdir / checkpoints / step folder, or a weights folder")
-    ap.add_argument("--height", type=int, required=True, help="input height (px)")
-    ap.add_argument("--width", type=int, required=True, help="input width (px)")
+    ap.add_argument("--height", type=int, default=None,
+                    help="input height (px); with --width: one padded size, output equal to "
+                         "predict's; without both: any size")
+    ap.add_argument("--width", type=int, default=None, help="input width (px)")
     ap.add_argument("--steps", type=int, default=None, help="reverse steps (default: config)")
     ap.add_argument("--out", required=True, help="output file, e.g. model.jaxexport")
     ap.add_argument("--platforms", default="cpu",
                     help="comma-separated lowering platforms, e.g. cpu,cuda")
     args = ap.parse_args(argv)
-    if args.height < 1 or args.width < 1:
+    if (args.height is None) != (args.width is None):
+        raise SystemExit("give both --height and --width (one size), or neither (any size)")
+    if args.height is not None and (args.height < 1 or args.width < 1):
         raise SystemExit(f"--height and --width must be positive, got {args.height} x "
                          f"{args.width}")
     if args.steps is not None and args.steps < 1:
@@ -183,9 +198,11 @@ def main(argv: Optional[Sequence[str]] = None) -> dict:
     meta["checkpoint_step"] = _checkpoint_step(args.checkpoint)
     save(exported, weights, meta, args.out)
     size = os.path.getsize(args.out)
-    print(f"wrote {args.out} ({size / 2**20:.1f} MiB; {', '.join(platforms)}) and "
-          f"{args.out}.json: pairs padding to {meta['padded_width']} x {meta['padded_height']}, "
-          f"{steps} steps {meta['indices']}")
+    sizes = ("any size" if meta["any_size"] else
+             f"pairs padding to {meta['padded_width']} x {meta['padded_height']}")
+    print(f"wrote {args.out} ({size / 2**20:.1f} MiB; {', '.join(platforms)}), "
+          f"{args.out}.weights.npz and {args.out}.json: {sizes}, {steps} steps "
+          f"{meta['indices']}")
     return meta
 
 

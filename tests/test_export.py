@@ -99,3 +99,23 @@ def test_metadata_and_input_errors(exported):
             export.load(path)
     finally:
         os.rename(path + ".bak", path + ".json")
+
+
+def test_any_size_export_runs_other_sizes(exported, tmp_path):
+    """Without --height / --width the spatial size is symbolic too: one artifact, any pair
+    (a shape-generic program: equal to predict to float32 round-off, ~1e-4 px)."""
+    config, variables, _, _, _ = exported
+    exp, weights, meta = export.export_predict(variables, config, None, None, 2)
+    assert meta["any_size"] and meta["padded_height"] is None
+    path = str(tmp_path / "any.jaxexport")
+    export.save(exp, weights, meta, path)
+    run = export.load(path)
+    rng = np.random.default_rng(5)
+    tex = rng.integers(0, 256, (40, 90 + 8, 3), np.uint8)  # pads to 64 x 128
+    left, right = tex[:, 4:94].copy(), tex[:, 8:98].copy()
+    pred = inference.predict(variables, left, right, config=config, num_steps=2)
+    refined, initial, conf = run(left[None], right[None])
+    np.testing.assert_allclose(refined[0], pred.refined, atol=5e-4, rtol=0)
+    np.testing.assert_allclose(initial[0], pred.initial, atol=5e-4, rtol=0)
+    with pytest.raises(ValueError, match="give both height and width"):
+        export.export_predict(variables, config, 64, None, 2)

@@ -24,6 +24,10 @@ from stereodiff_jax.checkpoint import (
 from stereodiff_jax.config_utils import load_config
 from stereodiff_jax.train_loop import TrainingDiverged, train
 
+# orbax's async reader leaves coroutines behind after a refused or failed read; the garbage
+# collector reports them later, in whichever test runs then. Harmless.
+pytestmark = pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 COMMON = ["--config.train.num_steps=6", "--config.train.checkpoint_every_steps=2",
           "--config.train.log_every_steps=2", "--config.data.val_size=0",
@@ -204,8 +208,6 @@ def test_failing_save_stops_with_a_clear_error_and_keeps_the_last_checkpoint(run
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
-# orbax's reader leaves an asyncio callback behind after the failed read; harmless
-@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
 def test_corrupt_and_empty_checkpoints_name_the_folder_and_step(runs, tmp_path):
     base, _, _ = runs
     work = tmp_path / "run"
