@@ -4,7 +4,7 @@ see stereodiff_jax/cli/evaluate.py.
     python evaluate.py --checkpoint weights/small_synthetic --left L.png --right R.png --out DIR
 """
 
-from stereodiff_jax.cli.evaluate import main, run  # noqa: F401  (main: tests call it)
+from stereodiff_jax.cli.evaluate import main, run  # noqa: F401  (evaluate.main stays importable)
 
 if __name__ == "__main__":
     run()

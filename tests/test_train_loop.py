@@ -22,7 +22,7 @@ from stereodiff_jax.checkpoint import (
     restore_variables,
 )
 from stereodiff_jax.config_utils import load_config
-from stereodiff_jax.train_loop import TrainingDiverged, train
+from stereodiff_jax.train_loop import train
 
 # orbax's async reader leaves coroutines behind after a refused or failed read; the garbage
 # collector reports them later, in whichever test runs then. Harmless.
