@@ -39,6 +39,7 @@ def get_config() -> ml_collections.ConfigDict:
     m.attention_residual = True  # inferred: C' = S + proj(attention) before the last 1x1
     m.cond_norm = "layer"  # ours: per-pixel LayerNorm on C' so the condition stays O(1) ("none")
     m.cond_image = False  # ours: add the left image to the condition (paper: Cat(C', D_ini) only)
+    m.condition = "dini_and_cprime"  # or "dini_only": no SAP / C' ("diffusion without SAP")
     m.norm = "batch"  # stereo-part normalisation: "batch" (GwcNet, paper) or "group" (tiny batches)
     m.unet_base = 32  # U-Net inner width
     m.unet_mults = (1, 2, 4, 8)  # width multipliers per level (H, H/2, H/4, H/8)

@@ -67,12 +67,22 @@ def _normalise(v):
 
 def config_differences(saved: dict, current: dict) -> list[str]:
     """'section.field: saved != current' for every architecture/schedule difference."""
+    import dataclasses
+
+    from stereodiff_jax.models.stereodiffuer import ModelConfig
+
+    # A model field added after a checkpoint was written reads as its default there.
+    defaults = {"model": _normalise({f.name: f.default for f in dataclasses.fields(ModelConfig)
+                                     if f.default is not dataclasses.MISSING})}
     diffs = []
     for sec in COMPATIBILITY_SECTIONS:
         a, b = _normalise(saved.get(sec, {})), _normalise(current.get(sec, {}))
         for k in sorted(set(a) | set(b)):
             if (sec, k) in RUNTIME_FIELDS:
                 continue
+            if k in defaults.get(sec, {}):
+                a.setdefault(k, defaults[sec][k])
+                b.setdefault(k, defaults[sec][k])
             if a.get(k, "<missing>") != b.get(k, "<missing>"):
                 diffs.append(f"{sec}.{k}: checkpoint {a.get(k, '<missing>')!r} != "
                              f"config {b.get(k, '<missing>')!r}")

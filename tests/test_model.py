@@ -190,7 +190,8 @@ def test_predict_after_fitting_refines_toward_ground_truth(config, fit, batch):
 
 @pytest.mark.parametrize("overrides", [{"refine_stride": 2}, {"remat": True},
                                        {"residual_y0": False, "stop_grad_dini": True},
-                                       {"norm": "batch", "cond_norm": "none"}])
+                                       {"norm": "batch", "cond_norm": "none"},
+                                       {"condition": "dini_only"}])
 def test_option_variants_trace_with_consistent_shapes(config, batch, overrides):
     c = config.copy_and_resolve_references()
     for k, v in overrides.items():
@@ -201,6 +202,11 @@ def test_option_variants_trace_with_consistent_shapes(config, batch, overrides):
         lambda s, b: step_lib.compute_loss(s.params, s.batch_stats, b, jax.random.PRNGKey(0),
                                            settings), state, batch)
     assert loss.shape == () and metrics["epe_init"].shape == ()
+    if overrides.get("condition") == "dini_only":  # no SAP, no cross-attention
+        assert not {"sap", "cross_attention"} & set(state.params)
+        assert {"sap", "cross_attention"} <= set(
+            jax.eval_shape(lambda k: step_lib.create_train_state(config, k),
+                           jax.random.PRNGKey(0)).params)
     ss = inference.SamplerSettings.from_config(c, 2)
     x = jnp.zeros((1, H, W, 3))
     refined, initial, conf, spread = jax.eval_shape(

@@ -26,7 +26,9 @@ from stereodiff_jax.train_loop import train
 
 # orbax's async reader leaves coroutines behind after a refused or failed read; the garbage
 # collector reports them later, in whichever test runs then. Harmless.
-pytestmark = pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+pytestmark = [pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning"),
+              pytest.mark.filterwarnings("ignore:coroutine '_read_array_index_and_device_put' "
+                                         "was never awaited:RuntimeWarning")]
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 COMMON = ["--config.train.num_steps=6", "--config.train.checkpoint_every_steps=2",
@@ -363,3 +365,15 @@ def test_learning_curve_script_writes_and_resumes(tmp_path, compile_cache):
     assert again.returncode == 0, again.stderr[-3000:]
     with open(tmp_path / "curve.json") as f:
         assert [r["step"] for r in json.load(f)["records"]] == [1, 6]
+
+
+def test_model_fields_added_after_a_checkpoint_read_as_their_defaults():
+    from stereodiff_jax.checkpoint import config_differences
+
+    saved = {"model": {"max_disp": 64}, "diffusion": {"num_timesteps": 1000}}
+    current = {"model": {"max_disp": 64, "condition": "dini_and_cprime"},
+               "diffusion": {"num_timesteps": 1000}}
+    assert config_differences(saved, current) == []
+    current["model"]["condition"] = "dini_only"
+    assert config_differences(saved, current) == [
+        "model.condition: checkpoint 'dini_and_cprime' != config 'dini_only'"]

@@ -12,7 +12,7 @@ the training step use. Both are methods of one module so they share one variable
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Mapping
+from typing import Any, Mapping, Optional
 
 import flax.linen as nn
 import flax.struct
@@ -62,6 +62,10 @@ class ModelConfig:
     attention_residual: bool = True
     cond_norm: str = "layer"
     cond_image: bool = False
+    # The diffusion condition (issue 8, the paper's "diffusion without SAP" row):
+    # "dini_and_cprime" (the paper: C' and norm(D_ini)) or "dini_only" (no SAP, no
+    # cross-attention: the U-Net sees norm(D_ini), and the image with cond_image).
+    condition: str = "dini_and_cprime"
     norm: str = "batch"
     unet_base: int = 32
     unet_mults: tuple = (1, 2, 4, 8)
@@ -87,6 +91,9 @@ class ModelConfig:
             raise ValueError(f"conv3d_impl must be 'auto', 'fast' or 'lax', got {self.conv3d_impl!r}")
         if self.cond_norm not in ("none", "layer"):
             raise ValueError(f"cond_norm must be 'none' or 'layer', got {self.cond_norm!r}")
+        if self.condition not in ("dini_and_cprime", "dini_only"):
+            raise ValueError(f"condition must be 'dini_and_cprime' or 'dini_only', got "
+                             f"{self.condition!r}")
         if self.norm not in ("batch", "group"):
             raise ValueError(f"norm must be 'batch' or 'group', got {self.norm!r}")
         if self.sap_input not in ("l4", "gwc"):
@@ -118,7 +125,8 @@ class StereoOutputs:
     disp_init: jax.Array  # [K=3, B, H, W] initial disparities, full-res pixels, k=0 coarsest
     confidence: tuple  # K arrays [B, H/2^(s+1), W/2^(s+1)]: peak probability per scale
     condition: jax.Array  # [K, B, H/r, W/r, cond_channels (+ 3) + 1]: Cat(C'^k, [left], norm(D_ini^k))
-    saliency: jax.Array  # [B, H/4, W/4, sap_channels]: the SAP map S of the left image
+    saliency: Optional[jax.Array]  # [B, H/4, W/4, sap_channels]: the SAP map S of the left
+    # image (None with condition="dini_only")
 
 
 class StereoDiffuer(nn.Module):
@@ -169,21 +177,22 @@ class StereoDiffuer(nn.Module):
             conf.append(p)
         disp_init = jnp.stack(disp_init)  # [K, B, H, W]
 
-        feat = l4[:B] if c.sap_input == "l4" else gl
-        s = self.sap(feat)  # [B, H/4, W/4, C]
-        h4, w4 = s.shape[1], s.shape[2]
-        # One cross-attention call for the three confidence maps (scales stacked on batch).
-        conf_q = jnp.concatenate([resize_map(p, h4, w4) for p in conf], axis=0)
-        s_rep = jnp.concatenate([s] * NUM_SCALES, axis=0)
-        cprime = self.cross_attention(s_rep, conf_q)  # [K B, h4, w4, cond]
-        if self.cond_layer_norm is not None:
-            cprime = self.cond_layer_norm(cprime)
         hr, wr = H // c.refine_stride, W // c.refine_stride
-        cprime = resize_map(cprime, hr, wr).reshape(NUM_SCALES, B, hr, wr, -1)
+        parts, s = [], None
+        if c.condition == "dini_and_cprime":
+            feat = l4[:B] if c.sap_input == "l4" else gl
+            s = self.sap(feat)  # [B, H/4, W/4, C]
+            h4, w4 = s.shape[1], s.shape[2]
+            # One cross-attention call for the three confidence maps (scales stacked on batch).
+            conf_q = jnp.concatenate([resize_map(p, h4, w4) for p in conf], axis=0)
+            s_rep = jnp.concatenate([s] * NUM_SCALES, axis=0)
+            cprime = self.cross_attention(s_rep, conf_q)  # [K B, h4, w4, cond]
+            if self.cond_layer_norm is not None:
+                cprime = self.cond_layer_norm(cprime)
+            parts.append(resize_map(cprime, hr, wr).reshape(NUM_SCALES, B, hr, wr, -1))
         dini = jax.lax.stop_gradient(disp_init) if c.stop_grad_dini else disp_init
         dnorm = normalize_disparity(dini, c.max_disp).reshape(NUM_SCALES * B, H, W)
         dnorm = resize_map(dnorm, hr, wr).reshape(NUM_SCALES, B, hr, wr, 1)
-        parts = [cprime]
         if c.cond_image:
             # Ours, off in the paper's config: the left image at the U-Net's resolution in the
             # condition, the only full-resolution cue of where edges are (C' is H/4 upsampled).
