@@ -32,15 +32,17 @@ from typing import Callable, Optional, Sequence
 
 import numpy as np
 
-from stereodiff_jax.geometry import pad_to_multiple, unpad
+from stereodiff_jax.geometry import pad_to_multiple, padding_for, unpad
 
 SIZE_MULTIPLE = 64  # models.stereodiffuer.SIZE_MULTIPLE, repeated to keep `load` model-free
 PAD_FILL = "reflect"  # inference.PAD_FILL
 FORMAT_VERSION = 1
 
 
-def _padded(n: int) -> int:
-    return -(-int(n) // SIZE_MULTIPLE) * SIZE_MULTIPLE
+def _padded_size(height: int, width: int) -> tuple[int, int]:
+    """(H, W) after `predict`'s pad to multiples of 64 (geometry.padding_for)."""
+    p = padding_for(int(height), int(width), SIZE_MULTIPLE)
+    return int(height) + p.top + p.bottom, int(width) + p.left + p.right
 
 
 def export_predict(variables, config, height: Optional[int], width: Optional[int],
@@ -74,7 +76,7 @@ def export_predict(variables, config, height: Optional[int], width: Optional[int
         H, W = SIZE_MULTIPLE * h, SIZE_MULTIPLE * w
     else:
         (b,) = jax.export.symbolic_shape("b")
-        H, W = _padded(height), _padded(width)
+        H, W = _padded_size(height, width)
     spec = jax.ShapeDtypeStruct((b, H, W, 3), jnp.float32)
     wspec = [jax.ShapeDtypeStruct(np.shape(x), x.dtype) for x in leaves]
     exported = jax.export.export(jax.jit(core), platforms=tuple(platforms))(wspec, spec, spec)
@@ -149,7 +151,7 @@ def load(path: str) -> Callable:
         if arrays[0].shape != arrays[1].shape:
             raise ValueError(f"left {arrays[0].shape} and right {arrays[1].shape} differ")
         h, w = arrays[0].shape[1:3]
-        if not any_size and (_padded(h), _padded(w)) != (H, W):
+        if not any_size and _padded_size(h, w) != (H, W):
             raise ValueError(
                 f"this export is for pairs that pad to {W} x {H} (width {W - 63}-{W}, height "
                 f"{H - 63}-{H}); got {w} x {h}. Export again with --height {h} --width {w}")
