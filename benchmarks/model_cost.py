@@ -13,6 +13,12 @@ Prints (and writes as JSON):
   inference     `predict`'s core for 1, 2, 4, 8, 12 steps, after compilation
   train_memory  XLA memory_analysis of the compiled full training step at the config's
                 batch size, with and without rematerialisation (compiled, not run)
+  train_memory_settings
+                the backend-independent estimate of `stereodiff_jax.memory` (saved
+                activations + parameters, gradients, Adam, EMA + the largest single op) for
+                float32 / bfloat16 / remat and their combinations, with the step's
+                XLA-counted TFLOPs (lowered, not compiled): a list of {"setting", "batch",
+                "six_loss_terms", "estimated_peak_gb", "step_tflops", ...}
 
 Timings are medians of --repeats calls after one warm-up call, each ended by
 block_until_ready; compilation is reported separately. Use --skip to leave parts out.
@@ -44,7 +50,7 @@ from stereodiff_jax.models.stereodiffuer import (  # noqa: E402
     param_breakdown,
 )
 
-PARTS = ("flops", "stereo", "unet", "inference", "memory")
+PARTS = ("flops", "stereo", "unet", "inference", "memory", "memory_settings")
 
 
 def _flops(compiled) -> float:
@@ -222,6 +228,16 @@ def main(argv=None):
                 "compile_s": time.perf_counter() - t,
                 "train_step_tflops": _flops(compiled) / 1e12}
             emit("train_memory", mem)
+    if "memory_settings" not in skip:
+        from stereodiff_jax import memory
+
+        tb = args.train_batch or int(config.train.batch_size)
+        th = args.train_height or int(config.train.crop_size[0])
+        tw = args.train_width or int(config.train.crop_size[1])
+        rows = []
+        for name, overrides in memory.TRAIN_MEMORY_SETTINGS:
+            rows += memory.settings_table(config, tb, th, tw, settings=((name, overrides),))
+            emit("train_memory_settings", rows)
     return report
 
 

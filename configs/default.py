@@ -39,6 +39,7 @@ def get_config() -> ml_collections.ConfigDict:
     m.attention_residual = True  # inferred: C' = S + proj(attention) before the last 1x1
     m.cond_norm = "layer"  # ours: per-pixel LayerNorm on C' so the condition stays O(1) ("none")
     m.cond_image = False  # ours: add the left image to the condition (paper: Cat(C', D_ini) only)
+    m.cond_warp = False  # ours: add left - right(x - D_ini), the initial map's photometric error
     m.condition = "dini_and_cprime"  # or "dini_only": no SAP / C' ("diffusion without SAP")
     m.norm = "batch"  # stereo-part normalisation: "batch" (GwcNet, paper) or "group" (tiny batches)
     m.unet_base = 32  # U-Net inner width
@@ -48,10 +49,14 @@ def get_config() -> ml_collections.ConfigDict:
     m.time_dim = 32  # sinusoidal embedding width of the schedule index j
     m.time_hidden = 128  # time MLP width
     m.residual_y0 = True  # inferred: y0_hat = norm(D_ini) + U-Net (zero-init last conv)
+    m.target = "disparity"  # what the diffusion denoises: "disparity" (paper) or "residual" (ours)
+    m.residual_scale = 24.0  # "residual" only: px per unit, y0 = clip((D - D_ini) / scale, -1, 1)
     m.stop_grad_dini = False  # stop the gradient of D_ini inside the condition (ablation)
     m.refine_stride = 1  # the U-Net runs at H / refine_stride (1 = full resolution)
     m.conv3d_impl = "auto"  # "fast" (CPU-friendly equivalent forms), "lax" (XLA's own), "auto" (fast on CPU)
-    m.remat = False  # rematerialise hourglass and U-Net blocks to save training memory
+    m.remat = False  # rematerialise hourglasses, U-Net blocks and normalisations (memory)
+    m.remat_policy = "nothing"  # what remat keeps: "nothing" | "dots" | "dots_no_batch"
+    m.compute_dtype = "float32"  # "bfloat16": convs / matmuls in bf16, float32 islands (issue 11)
 
     d = c.diffusion = ml_collections.ConfigDict()
     d.num_timesteps = 1000  # T
@@ -63,6 +68,7 @@ def get_config() -> ml_collections.ConfigDict:
     d.train_refine_scales = (0, 1, 2)  # scales whose D_ini is refined in training (0=coarsest)
     d.train_sampler_index_fraction = 0.0  # ours: share of examples whose j is a sampler index
     d.train_sampler_inputs = False  # ours: those examples get the sampler's own input (see train_step.py)
+    d.train_sampler_chain = False  # ours: ... computed by the whole chain from the start (n - 1 calls)
     d.eval_seed = 0  # fixed PRNG seed of the start noise at evaluation
 
     t = c.train = ml_collections.ConfigDict()
@@ -88,6 +94,7 @@ def get_config() -> ml_collections.ConfigDict:
     t.log_every_steps = 50
     t.eval_every_steps = 5000
     t.init_from = ""  # checkpoint folder of the previous stage (params + batch_stats only)
+    t.trainable = "all"  # "refinement": update SAP, attention and U-Net only (stereo part held)
 
     da = c.data = ml_collections.ConfigDict()
     # Training source: synthetic | sceneflow | kitti2015 | kitti2012 | kitti_mix | tfds

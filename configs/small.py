@@ -49,6 +49,10 @@ def get_config():
     # The condition also carries the left image (full resolution): C' is H/4 upsampled, so
     # without it the U-Net has no cue of where an edge lies within 4 px. Not the paper's.
     m.cond_image = True
+    # Measured and not adopted (issue 7, benchmarks/results/learning_curve_small_v3_*):
+    # model.target = "residual" (residual_scale 8 px), model.cond_warp and
+    # diffusion.train_sampler_chain; with all three the refinement became neutral
+    # (|refined - initial| <= 0.01 px after 480 steps) rather than helpful.
     t = c.train
     t.batch_size = 2
     t.crop_size = (128, 256)

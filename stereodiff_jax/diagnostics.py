@@ -29,8 +29,13 @@ from stereodiff_jax import metrics
 from stereodiff_jax import schedule as sched_lib
 from stereodiff_jax.geometry import pad_to_multiple, unpad
 from stereodiff_jax.inference import SamplerSettings, prepare_pair, start_state
-from stereodiff_jax.models.regression import denormalize_disparity, normalize_disparity, resize_map
-from stereodiff_jax.models.stereodiffuer import SIZE_MULTIPLE, StereoDiffuer
+from stereodiff_jax.models.regression import resize_map
+from stereodiff_jax.models.stereodiffuer import (
+    SIZE_MULTIPLE,
+    StereoDiffuer,
+    diffusion_target,
+    disparity_from_target,
+)
 from stereodiff_jax.sampler import reverse_sample
 
 TEACHER_FORCED_INDICES = (0, 88, 355, 800)
@@ -52,23 +57,25 @@ def _diagnose_core(variables, left, right, gt, key, *, settings: SamplerSettings
         jv = jnp.full((B,), j, jnp.int32)
         return model.apply(variables, y, jv, c, method=StereoDiffuer.denoise)
 
-    def px(y):  # [N, hr, wr] normalised -> [N, H, W] pixels
-        return denormalize_disparity(resize_map(y, H, W), cfg.max_disp)
+    dini = out.disp_init[-1]
+
+    def px(y):  # [N, hr, wr] in the diffusion's space -> [N, H, W] pixels
+        return disparity_from_target(cfg, resize_map(y, H, W), dini)
 
     clip = (-1.0, 1.0) if settings.clip_y0 else None
     y_init = start_state(settings, schedule, cond, noise)
     final, traj = reverse_sample(lambda y, jv, c: model.apply(
         variables, y, jv, c, method=StereoDiffuer.denoise), schedule, settings.indices, y_init,
         cond, clip_y0=clip, return_all=True)
-    gt_n = resize_map(normalize_disparity(jnp.clip(gt, 0.0, cfg.max_disp), cfg.max_disp), hr, wr)
+    gt_n = resize_map(diffusion_target(cfg, jnp.clip(gt, 0.0, cfg.max_disp), dini), hr, wr)
     tf, sens = [], []
     for j in tf_indices:
         y_j = sched_lib.q_sample(schedule, gt_n, jnp.full((B,), j, jnp.int32), noise)
         tf.append(px(den(y_j, j)))
-        sens.append(jnp.abs(den(gt_n, j) - den(jnp.zeros_like(gt_n), j)) * (cfg.max_disp / 2))
+        sens.append(jnp.abs(px(den(gt_n, j)) - px(den(jnp.zeros_like(gt_n), j))))
     jmax = max(settings.indices)
     no_cprime = cond.at[..., :-1].set(0.0)
-    dep_c = jnp.abs(den(noise, jmax) - den(noise, jmax, no_cprime)) * (cfg.max_disp / 2)
+    dep_c = jnp.abs(px(den(noise, jmax)) - px(den(noise, jmax, no_cprime)))
     return {
         "initial": out.disp_init[-1],
         "refined": px(final),

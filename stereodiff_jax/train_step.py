@@ -5,9 +5,10 @@ build the conditions of the refined scales, draw one schedule index and one nois
 example and per refined scale, noise the target in closed form, make ONE U-Net call on the
 stacked [K' B] batch, and minimise the six-term loss with Adam.
 
-Target: y0 = norm(clip(gt, 0, D)); where gt is invalid the target is filled with
-stop_gradient(norm(D_ini^k)) so the forward process sees a dense map (those pixels are
-not in the loss).
+Target: y0 = norm(clip(gt, 0, D)) (model.target = "residual": (gt - D_ini^k) / s, see
+`stereodiffuer.diffusion_target`); where gt is invalid the target is filled with the initial
+map's own value (norm(D_ini^k), or 0 for the residual) without gradient, so the forward
+process sees a dense map (those pixels are not in the loss).
 """
 
 from __future__ import annotations
@@ -26,12 +27,15 @@ from stereodiff_jax import schedule as sched_lib
 from stereodiff_jax.config_utils import model_config
 from stereodiff_jax.losses import stereodiffuer_loss, training_valid_mask
 from stereodiff_jax.models.cost_volume import avg_pool
-from stereodiff_jax.models.regression import (
-    denormalize_disparity,
-    normalize_disparity,
-    resize_map,
+from stereodiff_jax.models.regression import resize_map
+from stereodiff_jax.models.stereodiffuer import (
+    ModelConfig,
+    StereoDiffuer,
+    diffusion_target,
+    disparity_from_target,
+    init_model_variables,
+    initial_target,
 )
-from stereodiff_jax.models.stereodiffuer import ModelConfig, StereoDiffuer, init_model_variables
 
 
 class TrainState(train_state.TrainState):
@@ -60,8 +64,10 @@ class StepSettings:
     sampler_indices: tuple = ()
     sampler_index_fraction: float = 0.0
     sampler_inputs: bool = False
+    sampler_chain: bool = False
     start: str = "noise"
     clip_y0: bool = True
+    trainable: str = "all"
 
     @classmethod
     def from_config(cls, config: ml_collections.ConfigDict) -> "StepSettings":
@@ -93,10 +99,32 @@ class StepSettings:
                    sampler_indices=tuple(int(j) for j in sampler_idx),
                    sampler_index_fraction=frac,
                    sampler_inputs=bool(d.get("train_sampler_inputs", False)),
-                   start=str(d.start), clip_y0=bool(d.clip_y0))
+                   sampler_chain=bool(d.get("train_sampler_chain", False)),
+                   start=str(d.start), clip_y0=bool(d.clip_y0),
+                   trainable=_check_trainable(str(t.get("trainable", "all"))))
 
 
 LOSSES = ("mse", "smooth_l1")
+TRAINABLE = ("all", "refinement")
+# What train.trainable = "refinement" updates: SAP, the cross-attention, the condition's norm
+# and the U-Net; the stereo part (features, the three regularisers) is held fixed.
+REFINEMENT_MODULES = ("sap", "cross_attention", "cond_norm", "unet")
+
+
+def _check_trainable(value: str) -> str:
+    if value not in TRAINABLE:
+        raise ValueError(f"train.trainable must be one of {TRAINABLE}, got {value!r}")
+    return value
+
+
+def _hold_fixed(params, trainable: str):
+    """params with the modules outside `trainable` behind stop_gradient: their gradients are
+    exact zeros (so Adam, started from zero moments, leaves them unchanged) and XLA drops
+    their backward pass."""
+    if trainable == "all":
+        return params
+    return {k: (v if k in REFINEMENT_MODULES else jax.tree_util.tree_map(jax.lax.stop_gradient, v))
+            for k, v in params.items()}
 LR_SCHEDULES = ("piecewise", "cosine")
 
 
@@ -162,15 +190,35 @@ def _sampler_input(model, variables, schedule, settings, y0, cond, idx, pos, eps
     emulated: from the next larger index j' (its start state if j' is the top, else
     q_sample(y0, j', eps)) the U-Net's own y0_hat(j') (no gradient) and implied noise give
     y^[j] = sqrt(abar_j) y0_hat + sqrt(1 - abar_j) eps_hat, as `sampler.reverse_sample` moves.
+    With `settings.sampler_chain` the whole chain runs from the start instead (n - 1 calls),
+    so every index sees exactly the input inference gives it.
     """
     n = idx.shape[0]
     top = idx[n - 1]
     kb = y0.shape[0]
     if settings.start == "dini":
-        start = sched_lib.q_sample(schedule, jax.lax.stop_gradient(cond[..., -1]),
+        start = sched_lib.q_sample(schedule, jax.lax.stop_gradient(initial_target(model.cfg, cond)),
                                    jnp.full((kb,), top, jnp.int32), eps)
     else:
         start = eps
+    a = lambda t: schedule.sqrt_alpha_bar[t][:, None, None]  # noqa: E731
+    b = lambda t: schedule.sqrt_one_minus_alpha_bar[t][:, None, None]  # noqa: E731
+    if settings.sampler_chain:
+        # The whole chain from the start, as `sampler.reverse_sample` runs it (n - 1 U-Net
+        # calls without gradient): the input at every index is exactly inference's.
+        desc = tuple(sorted(settings.sampler_indices, reverse=True))
+        frozen_v, frozen_c = jax.lax.stop_gradient(variables), jax.lax.stop_gradient(cond)
+        y, states = start, [start]
+        for jc, jn in zip(desc[:-1], desc[1:]):
+            jc_v, jn_v = jnp.full((kb,), jc, jnp.int32), jnp.full((kb,), jn, jnp.int32)
+            y0p = jax.lax.stop_gradient(model.apply(frozen_v, y, jc_v, frozen_c,
+                                                    method=StereoDiffuer.denoise))
+            if settings.clip_y0:
+                y0p = jnp.clip(y0p, -1.0, 1.0)
+            y = a(jn_v) * y0p + b(jn_v) * (y - a(jc_v) * y0p) / b(jc_v)
+            states.append(y)
+        states = jnp.stack(states)  # [n, kb, h, w]; states[t] is the input at desc[t]
+        return jnp.take_along_axis(states, (n - 1 - pos)[None, :, None, None], axis=0)[0]
     j_prev = idx[jnp.minimum(pos + 1, n - 1)]
     y_prev = jnp.where((j_prev == top)[:, None, None], start,
                        sched_lib.q_sample(schedule, y0, j_prev, eps))
@@ -179,8 +227,6 @@ def _sampler_input(model, variables, schedule, settings, y0, cond, idx, pos, eps
         method=StereoDiffuer.denoise))
     if settings.clip_y0:
         y0_prev = jnp.clip(y0_prev, -1.0, 1.0)
-    a = lambda t: schedule.sqrt_alpha_bar[t][:, None, None]  # noqa: E731
-    b = lambda t: schedule.sqrt_one_minus_alpha_bar[t][:, None, None]  # noqa: E731
     eps_hat = (y_prev - a(j_prev) * y0_prev) / b(j_prev)
     j = idx[pos]
     stepped = a(j) * y0_prev + b(j) * eps_hat
@@ -191,6 +237,7 @@ def compute_loss(params, batch_stats, batch, key, settings: StepSettings, train:
     """Forward pass and loss; returns (loss, (metrics, new_batch_stats))."""
     cfg = settings.model
     model = StereoDiffuer(cfg)
+    params = _hold_fixed(params, settings.trainable)
     left, right = normalize_images(batch["left"]), normalize_images(batch["right"])
     gt = batch["disp"].astype(jnp.float32)
     valid = training_valid_mask(gt, cfg.max_disp, batch.get("valid"))
@@ -207,10 +254,11 @@ def compute_loss(params, batch_stats, batch, key, settings: StepSettings, train:
     r = cfg.refine_stride
     hr, wr = H // r, W // r
 
-    gt_norm = normalize_disparity(jnp.clip(jnp.where(valid, gt, 0.0), 0.0, cfg.max_disp), cfg.max_disp)
     dini = out.disp_init[jnp.asarray(ks)]  # [K', B, H, W]
-    fill = jax.lax.stop_gradient(normalize_disparity(dini, cfg.max_disp))
-    y0 = jnp.where(valid[None], gt_norm[None], fill).reshape(kb, H, W)
+    gt_t = diffusion_target(cfg, jnp.clip(jnp.where(valid, gt, 0.0), 0.0, cfg.max_disp)[None],
+                            dini)
+    fill = jax.lax.stop_gradient(diffusion_target(cfg, dini, dini))
+    y0 = jnp.where(valid[None], gt_t, fill).reshape(kb, H, W)
     if r > 1:
         y0 = avg_pool(y0[..., None], r)[..., 0]
     cond = out.condition[jnp.asarray(ks)].reshape(kb, hr, wr, -1)
@@ -233,7 +281,8 @@ def compute_loss(params, batch_stats, batch, key, settings: StepSettings, train:
                             _sampler_input(model, variables, schedule, settings, y0, cond, idx,
                                            pos, eps), y_j)
     y0_hat = model.apply(variables, y_j, j, cond, method=StereoDiffuer.denoise)
-    d_ref = denormalize_disparity(resize_map(y0_hat, H, W), cfg.max_disp).reshape(len(ks), B, H, W)
+    d_ref = disparity_from_target(cfg, resize_map(y0_hat, H, W),
+                                  dini.reshape(kb, H, W)).reshape(len(ks), B, H, W)
 
     loss, terms = stereodiffuer_loss(out.disp_init, d_ref, gt, valid, refine_scales=ks,
                                      weights=settings.loss_weights, init_loss=settings.init_loss,

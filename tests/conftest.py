@@ -7,7 +7,10 @@ import os
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 
+import atexit  # noqa: E402
+import shutil  # noqa: E402
 import sys  # noqa: E402
+import tempfile  # noqa: E402
 
 import jax  # noqa: E402
 
@@ -18,3 +21,11 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 jax.config.update("jax_num_cpu_devices", 2)
 # Tests check numbers, not speed: skip most of XLA's optimisation passes to compile faster.
 jax.config.update("jax_disable_most_optimizations", True)
+
+# One persistent compilation cache for the session: a program two tests build alike (the
+# smoke training step of gpu_check --tiny and of the mixed-precision test) compiles once.
+_CACHE = tempfile.mkdtemp(prefix="stereodiff_xla_cache_")
+atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
+jax.config.update("jax_compilation_cache_dir", _CACHE)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)

@@ -9,7 +9,12 @@ import pytest
 from stereodiff_jax import inference
 from stereodiff_jax import train_step as step_lib
 from stereodiff_jax.config_utils import load_config, model_config
-from stereodiff_jax.models.stereodiffuer import StereoDiffuer, StereoOutputs
+from stereodiff_jax.models.stereodiffuer import (
+    StereoDiffuer,
+    StereoOutputs,
+    diffusion_target,
+    disparity_from_target,
+)
 
 H, W = 64, 128
 
@@ -74,7 +79,7 @@ def test_outputs_have_one_structure_and_the_documented_shapes(config):
     assert jax.tree_util.tree_structure(ev) == jax.tree_util.tree_structure(tr)
     assert ev.disp_init.shape == (3, 2, H, W)
     assert [c.shape for c in ev.confidence] == [(2, 4, 8), (2, 8, 16), (2, 16, 32)]
-    assert ev.condition.shape == (3, 2, H, W, cfg.cond_channels + 3 * cfg.cond_image + 1)
+    assert ev.condition.shape == (3, 2, H, W, cfg.cond_channels + 3 * cfg.cond_image + 3 * cfg.cond_warp + 1)
     assert ev.saliency.shape == (2, H // 4, W // 4, cfg.channels[3])
     with pytest.raises(ValueError, match="multiple of 64"):
         model.apply(variables, x[:, :60], x[:, :60])
@@ -236,12 +241,15 @@ def _denoiser(config, variables, batch):
     right = step_lib.normalize_images(batch["right"])
     cond = jax.jit(lambda v: model.apply(v, left, right).condition[-1])(variables)
 
-    @jax.jit
-    def f(y, j, c):
-        return model.apply(variables, y, jnp.full((1,), j, jnp.int32), c,
-                           method=StereoDiffuer.denoise) * (cfg.max_disp / 2)  # px
+    dini = jax.jit(lambda v: model.apply(v, left, right).disp_init[-1])(variables)
 
-    gt_n = 2.0 * batch["disp"] / cfg.max_disp - 1.0
+    @jax.jit
+    def f(y, j, c):  # the denoiser's output in px
+        y0 = model.apply(variables, y, jnp.full((1,), j, jnp.int32), c,
+                         method=StereoDiffuer.denoise)
+        return disparity_from_target(cfg, y0, dini)
+
+    gt_n = diffusion_target(cfg, jnp.asarray(batch["disp"]), dini)
     return f, cond, gt_n
 
 

@@ -7,11 +7,13 @@ scale (architecture.md 1.5). What passes between scales is the 32-channel hourgl
 
 from __future__ import annotations
 
+from typing import Any
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from stereodiff_jax.models.layers import Conv3D, ConvBN3D, Norm
+from stereodiff_jax.models.layers import Conv3D, ConvBN3D, Norm, checkpoint_policy
 
 
 class Hourglass(nn.Module):
@@ -20,21 +22,25 @@ class Hourglass(nn.Module):
     channels: int
     impl: str = "auto"
     norm: str = "batch"
+    dtype: Any = jnp.float32
+    remat: bool = False  # rematerialise the normalisations (the whole block: Gamma.remat)
 
     @nn.compact
     def __call__(self, x, train: bool):
         c = self.channels
-        n = self.norm
-        a = ConvBN3D(2 * c, 3, 2, impl=self.impl, norm=n, name="conv1")(x, train)
-        b = ConvBN3D(2 * c, 3, 1, impl=self.impl, norm=n, name="conv2")(a, train)
-        d = ConvBN3D(4 * c, 3, 2, impl=self.impl, norm=n, name="conv3")(b, train)
-        e = ConvBN3D(4 * c, 3, 1, impl=self.impl, norm=n, name="conv4")(d, train)
-        up1 = Conv3D(2 * c, 3, 2, transpose=True, impl=self.impl, name="conv5")(e)
-        f = nn.relu(Norm(n, name="conv5_norm")(up1, train)
-                    + ConvBN3D(2 * c, 1, relu=False, norm=n, name="redir2")(b, train))
-        up2 = Conv3D(c, 3, 2, transpose=True, impl=self.impl, name="conv6")(f)
-        return nn.relu(Norm(n, name="conv6_norm")(up2, train)
-                       + ConvBN3D(c, 1, relu=False, norm=n, name="redir1")(x, train))
+        n, dt, im, rm = self.norm, self.dtype, self.impl, self.remat
+        a = ConvBN3D(2 * c, 3, 2, impl=im, norm=n, dtype=dt, remat=rm, name="conv1")(x, train)
+        b = ConvBN3D(2 * c, 3, 1, impl=im, norm=n, dtype=dt, remat=rm, name="conv2")(a, train)
+        d = ConvBN3D(4 * c, 3, 2, impl=im, norm=n, dtype=dt, remat=rm, name="conv3")(b, train)
+        e = ConvBN3D(4 * c, 3, 1, impl=im, norm=n, dtype=dt, remat=rm, name="conv4")(d, train)
+        up1 = Conv3D(2 * c, 3, 2, transpose=True, impl=im, dtype=dt, name="conv5")(e)
+        f = nn.relu(Norm(n, rm, name="conv5_norm")(up1, train)
+                    + ConvBN3D(2 * c, 1, relu=False, norm=n, dtype=dt, remat=rm,
+                               name="redir2")(b, train))
+        up2 = Conv3D(c, 3, 2, transpose=True, impl=im, dtype=dt, name="conv6")(f)
+        return nn.relu(Norm(n, rm, name="conv6_norm")(up2, train)
+                       + ConvBN3D(c, 1, relu=False, norm=n, dtype=dt, remat=rm,
+                                  name="redir1")(x, train))
 
 
 class Gamma(nn.Module):
@@ -44,19 +50,26 @@ class Gamma(nn.Module):
     impl: str = "auto"
     remat: bool = False
     norm: str = "batch"
+    dtype: Any = jnp.float32
+    remat_policy: str = "nothing"
 
     @nn.compact
     def __call__(self, vol, train: bool):
         c = self.channels
-        n = self.norm
-        x = ConvBN3D(c, impl=self.impl, norm=n, name="pre0_0")(vol, train)
-        x = ConvBN3D(c, impl=self.impl, norm=n, name="pre0_1")(x, train)
-        y = ConvBN3D(c, impl=self.impl, norm=n, name="pre1_0")(x, train)
-        x = x + ConvBN3D(c, relu=False, impl=self.impl, norm=n, name="pre1_1")(y, train)
-        hg_cls = nn.remat(Hourglass, static_argnums=(2,)) if self.remat else Hourglass
-        feat = hg_cls(c, self.impl, n, name="hourglass")(x, train)
-        h = ConvBN3D(c, impl=self.impl, norm=n, name="head0")(feat, train)
-        cost = Conv3D(1, 3, impl=self.impl, name="head1")(h)[..., 0]
+        n, dt, im, rm = self.norm, self.dtype, self.impl, self.remat
+        x = ConvBN3D(c, impl=im, norm=n, dtype=dt, remat=rm, name="pre0_0")(vol, train)
+        x = ConvBN3D(c, impl=im, norm=n, dtype=dt, remat=rm, name="pre0_1")(x, train)
+        y = ConvBN3D(c, impl=im, norm=n, dtype=dt, remat=rm, name="pre1_0")(x, train)
+        x = x + ConvBN3D(c, relu=False, impl=im, norm=n, dtype=dt, remat=rm,
+                         name="pre1_1")(y, train)
+        hg_cls = (nn.remat(Hourglass, static_argnums=(2,),
+                           policy=checkpoint_policy(self.remat_policy))
+                  if self.remat else Hourglass)
+        feat = hg_cls(c, im, n, dt, rm, name="hourglass")(x, train)
+        h = ConvBN3D(c, impl=im, norm=n, dtype=dt, remat=rm, name="head0")(feat, train)
+        # Float32 island: the one-channel cost head (cheap: 1/c of a layer's FLOPs) feeds the
+        # softmax / soft-argmin, where a logit error of 0.4 % (bfloat16) moves probabilities.
+        cost = Conv3D(1, 3, impl=im, dtype=jnp.float32, name="head1")(h)[..., 0]
         return feat, cost
 
 

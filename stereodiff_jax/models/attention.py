@@ -11,6 +11,8 @@ condition's channel count.
 
 from __future__ import annotations
 
+from typing import Any
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -21,6 +23,7 @@ class ConfidenceCrossAttention(nn.Module):
     num_heads: int = 4
     out_channels: int = 32
     residual: bool = True
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, s, conf):
@@ -32,18 +35,23 @@ class ConfidenceCrossAttention(nn.Module):
             raise ValueError(f"key_dim {self.key_dim} and channels {C} must divide into "
                              f"{self.num_heads} heads")
         n, H = h * w, self.num_heads
-        q = nn.relu(nn.Conv(self.key_dim, (3, 3), padding="SAME", name="q0")(conf[..., None]))
-        q = nn.Conv(self.key_dim, (1, 1), name="q1")(q)
-        k = nn.Conv(self.key_dim, (1, 1), name="k")(s)
-        v = nn.Conv(C, (1, 1), name="v")(s)
-        q = q.reshape(B, n, H, self.key_dim // H)
-        k = k.reshape(B, n, H, self.key_dim // H)
-        v = v.reshape(B, n, H, C // H)
+        dt = self.dtype
+        s = s.astype(dt)
+        q = nn.relu(nn.Conv(self.key_dim, (3, 3), padding="SAME", dtype=dt, name="q0")(
+            conf[..., None].astype(dt)))
+        q = nn.Conv(self.key_dim, (1, 1), dtype=dt, name="q1")(q)
+        k = nn.Conv(self.key_dim, (1, 1), dtype=dt, name="k")(s)
+        v = nn.Conv(C, (1, 1), dtype=dt, name="v")(s)
+        # Float32 island: phi_k is a softmax over the N positions and the context sums N
+        # products (weights ~1/N); both are cheap next to the convolutions.
+        q = q.astype(jnp.float32).reshape(B, n, H, self.key_dim // H)
+        k = k.astype(jnp.float32).reshape(B, n, H, self.key_dim // H)
+        v = v.astype(jnp.float32).reshape(B, n, H, C // H)
         phi_q = jax.nn.softmax(q, axis=-1)  # over each query row's features
         phi_k = jax.nn.softmax(k, axis=1)  # over positions, per key channel
         ctx = jnp.einsum("bnhk,bnhv->bhkv", phi_k, v)
-        out = jnp.einsum("bnhk,bhkv->bnhv", phi_q, ctx).reshape(B, h, w, C)
-        y = nn.Conv(C, (1, 1), name="proj")(out)
+        out = jnp.einsum("bnhk,bhkv->bnhv", phi_q, ctx).reshape(B, h, w, C).astype(dt)
+        y = nn.Conv(C, (1, 1), dtype=dt, name="proj")(out)
         if self.residual:
             y = s + y
-        return nn.Conv(self.out_channels, (1, 1), name="out")(y)
+        return nn.Conv(self.out_channels, (1, 1), dtype=dt, name="out")(y)

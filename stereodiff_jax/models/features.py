@@ -7,7 +7,7 @@ gwc feature g = Cat(l2, l3, l4); concat feature c = 1x1(ConvBN 3x3 +R (g)), no b
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Any, Sequence
 
 import flax.linen as nn
 import jax.numpy as jnp
@@ -24,25 +24,28 @@ class FeatureExtractor(nn.Module):
     concat_channels: int = 12
     concat_hidden: int = 128
     norm: str = "batch"
+    dtype: Any = jnp.float32
+    remat: bool = False  # rematerialise the normalisations
 
     @nn.compact
     def __call__(self, x, train: bool):
         s = self.stem_channels
-        n = self.norm
-        x = ConvBN2D(s, 3, 2, norm=n, name="stem0")(x, train)
-        x = ConvBN2D(s, 3, 1, norm=n, name="stem1")(x, train)
-        x = ConvBN2D(s, 3, 1, norm=n, name="stem2")(x, train)
+        n, dt, rm = self.norm, self.dtype, self.remat
+        x = x.astype(dt)
+        x = ConvBN2D(s, 3, 2, norm=n, dtype=dt, remat=rm, name="stem0")(x, train)
+        x = ConvBN2D(s, 3, 1, norm=n, dtype=dt, remat=rm, name="stem1")(x, train)
+        x = ConvBN2D(s, 3, 1, norm=n, dtype=dt, remat=rm, name="stem2")(x, train)
         outs = []
         strides = (1, 2, 1, 1)
         dilations = (1, 1, 1, 2)
         for li, (ch, nb, st, dil) in enumerate(zip(self.channels, self.blocks, strides, dilations)):
             for bi in range(nb):
-                x = BasicBlock(ch, st if bi == 0 else 1, dil, n,
+                x = BasicBlock(ch, st if bi == 0 else 1, dil, n, dt, rm,
                                name=f"layer{li + 1}_{bi}")(x, train)
             outs.append(x)
         l2, l3, l4 = outs[1], outs[2], outs[3]
         g = jnp.concatenate([l2, l3, l4], axis=-1)
-        c = ConvBN2D(self.concat_hidden, 3, 1, norm=n, name="concat0")(g, train)
+        c = ConvBN2D(self.concat_hidden, 3, 1, norm=n, dtype=dt, remat=rm, name="concat0")(g, train)
         c = nn.Conv(self.concat_channels, (1, 1), use_bias=False, kernel_init=he_fan_out,
-                    name="concat1")(c)
+                    dtype=dt, name="concat1")(c)
         return g, c, l4

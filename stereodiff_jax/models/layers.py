@@ -30,7 +30,7 @@ axis (x[n] = 0), so every size doubles exactly.
 
 from __future__ import annotations
 
-from typing import Callable
+from typing import Any, Callable
 
 import flax.linen as nn
 import jax
@@ -54,6 +54,23 @@ def resolve_impl(impl: str) -> str:
     if impl not in IMPLS:
         raise ValueError(f"conv3d_impl must be 'auto' or one of {IMPLS}, got {impl!r}")
     return impl
+
+
+REMAT_POLICIES = ("nothing", "dots", "dots_no_batch")
+
+
+def checkpoint_policy(name: str):
+    """A `jax.checkpoint` policy by name: "nothing" (recompute everything inside a block,
+    nn.remat's default), "dots" (keep matmul outputs), "dots_no_batch" (keep those without
+    batch dimensions). Convolutions are not dots: for the 3-D stacks "dots" keeps little more
+    than "nothing" (measured in benchmarks/model_cost.py's train_memory_settings)."""
+    if name == "nothing":
+        return None
+    if name == "dots":
+        return jax.checkpoint_policies.dots_saveable
+    if name == "dots_no_batch":
+        return jax.checkpoint_policies.dots_with_no_batch_dims_saveable
+    raise ValueError(f"remat_policy must be one of {REMAT_POLICIES}, got {name!r}")
 
 
 def _check_impl(impl: str) -> None:
@@ -238,6 +255,7 @@ class Conv3D(nn.Module):
     use_bias: bool = False
     impl: str = "auto"
     kernel_init: Callable = he_fan_out
+    dtype: Any = jnp.float32  # compute dtype (the kernel is stored in float32)
 
     @nn.compact
     def __call__(self, x):
@@ -245,7 +263,7 @@ class Conv3D(nn.Module):
         ks = self.kernel_size
         cin = x.shape[-1]
         kernel = self.param("kernel", self.kernel_init, (ks, ks, ks, cin, self.features))
-        kernel = kernel.astype(x.dtype)
+        x, kernel = x.astype(self.dtype), kernel.astype(self.dtype)
         if self.transpose:
             if ks != 3 or self.strides != 2:
                 raise ValueError("transposed Conv3D supports kernel 3, stride 2 only")
@@ -265,12 +283,28 @@ class Conv3D(nn.Module):
         return y
 
 
-def batch_norm(train: bool, name: str | None = None) -> nn.BatchNorm:
-    # PyTorch momentum 0.1 <-> Flax momentum 0.9 (decay of the running average).
-    return nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=1e-5, name=name)
-
-
 NORMS = ("batch", "group")
+
+
+class _BatchNormF32(nn.BatchNorm):
+    """BatchNorm (PyTorch momentum 0.1) computed in float32, returned in x's dtype."""
+
+    momentum: float = 0.9
+    epsilon: float = 1e-5
+
+    def __call__(self, x):
+        return super().__call__(x.astype(jnp.float32)).astype(x.dtype)
+
+
+class _GroupNormF32(nn.GroupNorm):
+    """GroupNorm computed in float32, returned in x's dtype. Two-pass variance:
+    E[x^2] - E[x]^2 loses the digits a 1-vs-2-device check needs."""
+
+    epsilon: float = 1e-5
+    use_fast_variance: bool = False
+
+    def __call__(self, x):
+        return super().__call__(x.astype(jnp.float32)).astype(x.dtype)
 
 
 def group_count(channels: int) -> int:
@@ -290,15 +324,21 @@ class Norm(nn.Module):
     """
 
     kind: str = "batch"
+    # Recompute the normalisation in the backward pass: autodiff otherwise keeps its float32
+    # temporaries (x - mean, its square), two to four times the bytes of a bfloat16 x.
+    remat: bool = False
 
     @nn.compact
     def __call__(self, x, train: bool):
+        # Float32 island: statistics, running averages and the normalisation itself are
+        # float32 whatever x is (a bfloat16 mean of 10^4 values keeps ~3 digits); the
+        # output returns to x's dtype.
         if self.kind == "batch":
-            return batch_norm(train, "bn")(x)
+            cls = nn.remat(_BatchNormF32) if self.remat else _BatchNormF32
+            return cls(not train, name="bn")(x)
         if self.kind == "group":
-            # two-pass variance: E[x^2] - E[x]^2 loses the digits a 1-vs-2-device check needs
-            return nn.GroupNorm(group_count(x.shape[-1]), epsilon=1e-5, use_fast_variance=False,
-                                name="gn")(x)
+            cls = nn.remat(_GroupNormF32) if self.remat else _GroupNormF32
+            return cls(group_count(x.shape[-1]), name="gn")(x)
         raise ValueError(f"model.norm must be one of {NORMS}, got {self.kind!r}")
 
 
@@ -312,12 +352,14 @@ class ConvBN3D(nn.Module):
     relu: bool = True
     impl: str = "auto"
     norm: str = "batch"
+    dtype: Any = jnp.float32
+    remat: bool = False  # rematerialise the normalisation (see Norm)
 
     @nn.compact
     def __call__(self, x, train: bool):
         x = Conv3D(self.features, self.kernel_size, self.strides, self.transpose, impl=self.impl,
-                   name="conv")(x)
-        x = Norm(self.norm, name="norm")(x, train)
+                   dtype=self.dtype, name="conv")(x)
+        x = Norm(self.norm, self.remat, name="norm")(x, train)
         return nn.relu(x) if self.relu else x
 
 
@@ -330,14 +372,16 @@ class ConvBN2D(nn.Module):
     dilation: int = 1
     relu: bool = True
     norm: str = "batch"
+    dtype: Any = jnp.float32
+    remat: bool = False  # rematerialise the normalisation (see Norm)
 
     @nn.compact
     def __call__(self, x, train: bool):
         pad = self.dilation * (self.kernel_size // 2)
         x = nn.Conv(self.features, (self.kernel_size,) * 2, strides=self.strides,
                     padding=((pad, pad), (pad, pad)), kernel_dilation=self.dilation,
-                    use_bias=False, kernel_init=he_fan_out, name="conv")(x)
-        x = Norm(self.norm, name="norm")(x, train)
+                    use_bias=False, kernel_init=he_fan_out, dtype=self.dtype, name="conv")(x)
+        x = Norm(self.norm, self.remat, name="norm")(x, train)
         return nn.relu(x) if self.relu else x
 
 
@@ -348,15 +392,18 @@ class BasicBlock(nn.Module):
     strides: int = 1
     dilation: int = 1
     norm: str = "batch"
+    dtype: Any = jnp.float32
+    remat: bool = False
 
     @nn.compact
     def __call__(self, x, train: bool):
-        n = self.norm
-        y = ConvBN2D(self.features, 3, self.strides, self.dilation, relu=True, norm=n,
-                     name="conv1")(x, train)
-        y = ConvBN2D(self.features, 3, 1, self.dilation, relu=False, norm=n, name="conv2")(y, train)
+        n, dt, rm = self.norm, self.dtype, self.remat
+        y = ConvBN2D(self.features, 3, self.strides, self.dilation, relu=True, norm=n, dtype=dt,
+                     remat=rm, name="conv1")(x, train)
+        y = ConvBN2D(self.features, 3, 1, self.dilation, relu=False, norm=n, dtype=dt,
+                     remat=rm, name="conv2")(y, train)
         if self.strides != 1 or x.shape[-1] != self.features:
-            x = ConvBN2D(self.features, 1, self.strides, relu=False, norm=n,
-                         name="downsample")(x, train)
+            x = ConvBN2D(self.features, 1, self.strides, relu=False, norm=n, dtype=dt,
+                         remat=rm, name="downsample")(x, train)
         return x + y
 

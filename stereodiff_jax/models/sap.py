@@ -20,6 +20,8 @@ paper's Table 2 ablation.
 
 from __future__ import annotations
 
+from typing import Any
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -30,6 +32,7 @@ class SAP(nn.Module):
     scale_by_n: bool = True
     use_ssb: bool = True
     use_csb: bool = True
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, f):
@@ -37,10 +40,14 @@ class SAP(nn.Module):
         if C != self.channels:
             raise ValueError(f"SAP expects {self.channels} channels, got feature shape {f.shape}")
         n = h * w
-        fused = jnp.zeros_like(f)
+        dt = self.dtype
+        f = f.astype(dt)
+        fused = jnp.zeros(f.shape, jnp.float32)
+        # Float32 island: the softmaxes over the N positions and the sums they weight (each
+        # weight is ~1/N, below bfloat16's resolution next to 1 for N in the thousands).
         if self.use_ssb:
-            fs1 = nn.Conv(C, (1, 1), name="s1")(f)
-            fs2 = nn.Conv(C, (1, 1), name="s2")(f)
+            fs1 = nn.Conv(C, (1, 1), dtype=dt, name="s1")(f).astype(jnp.float32)
+            fs2 = nn.Conv(C, (1, 1), dtype=dt, name="s2")(f).astype(jnp.float32)
             p = jnp.mean(fs1, axis=(1, 2))  # [B, C]
             a = jax.nn.softmax(fs2.reshape(B, n, C), axis=1)  # each channel sums to 1 over N
             o_s = jnp.einsum("bc,bnc->bn", p, a)
@@ -48,9 +55,9 @@ class SAP(nn.Module):
                 o_s = o_s * n
             fused = fused + o_s.reshape(B, h, w, 1)
         if self.use_csb:
-            fc1 = nn.Conv(C, (1, 1), name="c1")(f)
-            fc2 = nn.Conv(1, (1, 1), name="c2")(f)
+            fc1 = nn.Conv(C, (1, 1), dtype=dt, name="c1")(f).astype(jnp.float32)
+            fc2 = nn.Conv(1, (1, 1), dtype=dt, name="c2")(f).astype(jnp.float32)
             wts = jax.nn.softmax(fc2.reshape(B, n), axis=1)
             o_c = jnp.einsum("bnc,bn->bc", fc1.reshape(B, n, C), wts)
             fused = fused + o_c[:, None, None, :]
-        return nn.Conv(C, (3, 3), padding="SAME", name="fuse")(fused) + f
+        return nn.Conv(C, (3, 3), padding="SAME", dtype=dt, name="fuse")(fused.astype(dt)) + f

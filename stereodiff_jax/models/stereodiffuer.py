@@ -24,7 +24,9 @@ from stereodiff_jax.models.aggregation import Gamma, coarse_to_fine
 from stereodiff_jax.models.attention import ConfidenceCrossAttention
 from stereodiff_jax.models.cost_volume import avg_pool, combined_volume
 from stereodiff_jax.models.features import FeatureExtractor
+from stereodiff_jax.models.layers import REMAT_POLICIES
 from stereodiff_jax.models.regression import (
+    denormalize_disparity,
     normalize_disparity,
     resize_map,
     soft_argmin,
@@ -62,6 +64,10 @@ class ModelConfig:
     attention_residual: bool = True
     cond_norm: str = "layer"
     cond_image: bool = False
+    # Ours, off in the paper's config: the photometric error of the initial map, left image
+    # minus the right image sampled at x - D_ini (3 channels), at the U-Net's resolution.
+    # It marks where D_ini is wrong, the cue classic refinement networks are given.
+    cond_warp: bool = False
     # The diffusion condition (issue 8, the paper's "diffusion without SAP" row):
     # "dini_and_cprime" (the paper: C' and norm(D_ini)) or "dini_only" (no SAP, no
     # cross-attention: the U-Net sees norm(D_ini), and the image with cond_image).
@@ -74,10 +80,20 @@ class ModelConfig:
     time_dim: int = 32
     time_hidden: int = 128
     residual_y0: bool = True
+    # What the diffusion denoises (ours, issue 7): "disparity" (the paper: y0 = norm(D) in
+    # [-1, 1], 1 unit = D / 2 px) or "residual" (y0 = (D - D_ini) / residual_scale, clipped to
+    # [-1, 1]). See `diffusion_target`.
+    target: str = "disparity"
+    residual_scale: float = 24.0  # px per unit of the residual target (D / 8 at D = 192)
     stop_grad_dini: bool = False
     refine_stride: int = 1
     conv3d_impl: str = "auto"
     remat: bool = False
+    remat_policy: str = "nothing"  # what a rematerialised block keeps: layers.checkpoint_policy
+    # Mixed precision (issue 11): parameters, optimiser state, normalisation statistics,
+    # the cost heads' softmax / soft-argmin, the attention softmaxes, the sampler and the
+    # loss stay float32; convolutions and matmuls run in this dtype.
+    compute_dtype: str = "float32"
 
     def __post_init__(self):
         if self.max_disp % SIZE_MULTIPLE:
@@ -94,6 +110,16 @@ class ModelConfig:
         if self.condition not in ("dini_and_cprime", "dini_only"):
             raise ValueError(f"condition must be 'dini_and_cprime' or 'dini_only', got "
                              f"{self.condition!r}")
+        if self.target not in ("disparity", "residual"):
+            raise ValueError(f"target must be 'disparity' or 'residual', got {self.target!r}")
+        if not self.residual_scale > 0:
+            raise ValueError(f"residual_scale must be positive (px), got {self.residual_scale}")
+        if self.remat_policy not in REMAT_POLICIES:
+            raise ValueError(f"remat_policy must be one of {REMAT_POLICIES}, got "
+                             f"{self.remat_policy!r}")
+        if self.compute_dtype not in ("float32", "bfloat16"):
+            raise ValueError(f"compute_dtype must be 'float32' or 'bfloat16', got "
+                             f"{self.compute_dtype!r}")
         if self.norm not in ("batch", "group"):
             raise ValueError(f"norm must be 'batch' or 'group', got {self.norm!r}")
         if self.sap_input not in ("l4", "gwc"):
@@ -134,19 +160,21 @@ class StereoDiffuer(nn.Module):
 
     def setup(self):
         c = self.cfg
+        dt = jnp.dtype(c.compute_dtype)
         self.features = FeatureExtractor(c.stem_channels, c.channels, c.blocks,
-                                         c.concat_channels, c.concat_hidden, c.norm)
-        self.gammas = [Gamma(c.gamma_channels, c.conv3d_impl, c.remat, c.norm, name=f"gamma{k}")
-                       for k in range(NUM_SCALES)]
-        self.sap = SAP(c.sap_channels, c.sap_scale_by_n, c.use_ssb, c.use_csb)
+                                         c.concat_channels, c.concat_hidden, c.norm, dt,
+                                         c.remat)
+        self.gammas = [Gamma(c.gamma_channels, c.conv3d_impl, c.remat, c.norm, dt,
+                             c.remat_policy, name=f"gamma{k}") for k in range(NUM_SCALES)]
+        self.sap = SAP(c.sap_channels, c.sap_scale_by_n, c.use_ssb, c.use_csb, dt)
         self.cross_attention = ConfidenceCrossAttention(c.key_dim, c.num_heads, c.cond_channels,
-                                                        c.attention_residual)
+                                                        c.attention_residual, dt)
         # C' has no prescribed scale in the paper; its raw magnitude follows S, which grows
         # with training (hundreds to thousands when SSB's output was multiplied by N) and then
         # drowns y after the U-Net's stem. A per-pixel LayerNorm keeps every channel O(1).
         self.cond_layer_norm = nn.LayerNorm(name="cond_norm") if c.cond_norm == "layer" else None
         self.unet = ConditionalUNet(c.unet_base, c.unet_mults, c.unet_res_blocks, c.unet_groups,
-                                    c.time_dim, c.time_hidden, c.remat)
+                                    c.time_dim, c.time_hidden, c.remat, dt, c.remat_policy)
 
     def __call__(self, left, right, train: bool = False) -> StereoOutputs:
         """left, right [B, H, W, 3] in [-1, 1] -> StereoOutputs."""
@@ -188,7 +216,8 @@ class StereoDiffuer(nn.Module):
             s_rep = jnp.concatenate([s] * NUM_SCALES, axis=0)
             cprime = self.cross_attention(s_rep, conf_q)  # [K B, h4, w4, cond]
             if self.cond_layer_norm is not None:
-                cprime = self.cond_layer_norm(cprime)
+                cprime = self.cond_layer_norm(cprime.astype(jnp.float32))
+            cprime = cprime.astype(jnp.float32)  # the condition is float32 (small; see denoise)
             parts.append(resize_map(cprime, hr, wr).reshape(NUM_SCALES, B, hr, wr, -1))
         dini = jax.lax.stop_gradient(disp_init) if c.stop_grad_dini else disp_init
         dnorm = normalize_disparity(dini, c.max_disp).reshape(NUM_SCALES * B, H, W)
@@ -196,8 +225,15 @@ class StereoDiffuer(nn.Module):
         if c.cond_image:
             # Ours, off in the paper's config: the left image at the U-Net's resolution in the
             # condition, the only full-resolution cue of where edges are (C' is H/4 upsampled).
-            img = resize_map(left, hr, wr)
+            img = resize_map(left.astype(jnp.float32), hr, wr)
             parts.append(jnp.broadcast_to(img[None], (NUM_SCALES,) + img.shape))
+        if c.cond_warp:
+            lr_ = resize_map(left.astype(jnp.float32), hr, wr)
+            rr_ = resize_map(right.astype(jnp.float32), hr, wr)
+            d_r = resize_map(jax.lax.stop_gradient(dini).reshape(NUM_SCALES * B, H, W), hr, wr)
+            d_r = d_r.reshape(NUM_SCALES, B, hr, wr) * (wr / W)  # px at the U-Net's width
+            warped = jax.vmap(lambda d: warp_right(rr_, d))(d_r)  # [K, B, hr, wr, 3]
+            parts.append(lr_[None] - warped)
         condition = jnp.concatenate(parts + [dnorm], axis=-1)  # norm(D_ini) stays last
         return StereoOutputs(disp_init=disp_init, confidence=tuple(conf), condition=condition,
                              saliency=s)
@@ -214,12 +250,60 @@ class StereoDiffuer(nn.Module):
         """y0_hat = f_theta(y^[j], j, x): y [N, h, w], j [N] int32, cond [N, h, w, Cc + 1].
 
         With `residual_y0` the U-Net predicts a correction to norm(D_ini), the condition's
-        last channel (architecture.md 1.10); the model still outputs y0_hat.
+        last channel (architecture.md 1.10); the model still outputs y0_hat. With
+        target = "residual" y0 is itself a correction, so the U-Net's output is y0_hat (zero
+        at initialisation: refined = initial).
         """
         out = self.unet(y, j, cond)
-        if self.cfg.residual_y0:
+        if self.cfg.residual_y0 and self.cfg.target == "disparity":
             out = cond[..., -1] + out
         return out
+
+
+def warp_right(right: jax.Array, disp: jax.Array) -> jax.Array:
+    """right [B, h, w, C], disp [B, h, w] (px, >= 0) -> right sampled at (y, x - disp),
+    linear in x; columns left of the image read the first column."""
+    B, h, w, C = right.shape
+    x = jnp.arange(w, dtype=jnp.float32)[None, None, :] - disp
+    x = jnp.clip(x, 0.0, w - 1.0)
+    x0 = jnp.floor(x)
+    t = (x - x0)[..., None]
+    i0 = x0.astype(jnp.int32)
+    i1 = jnp.minimum(i0 + 1, w - 1)
+    g0 = jnp.take_along_axis(right, i0[..., None], axis=2)
+    g1 = jnp.take_along_axis(right, i1[..., None], axis=2)
+    return (1.0 - t) * g0 + t * g1
+
+
+def diffusion_target(cfg: ModelConfig, disp: jax.Array, dini: jax.Array) -> jax.Array:
+    """Disparities (px) -> the space the diffusion runs in, given the initial map (px).
+
+    "disparity" (the paper): norm(D) = 2 D / max_disp - 1, so one unit is max_disp / 2 px
+    (32 px in the small config) and a U-Net error of 0.01 is 0.3 px. "residual" (ours):
+    (D - D_ini) / residual_scale clipped to [-1, 1], so the same error is
+    0.01 residual_scale px and pure noise is close to the target's prior (most residuals
+    are near 0). D_ini enters without gradient: the initial map is trained by its own loss
+    terms, the refined terms train the refinement.
+    """
+    if cfg.target == "disparity":
+        return normalize_disparity(disp, cfg.max_disp)
+    r = (disp - jax.lax.stop_gradient(dini)) / cfg.residual_scale
+    return jnp.clip(r, -1.0, 1.0)
+
+
+def disparity_from_target(cfg: ModelConfig, y0: jax.Array, dini: jax.Array) -> jax.Array:
+    """The inverse of `diffusion_target` (without its clip): y0 and dini at one size -> px."""
+    if cfg.target == "disparity":
+        return denormalize_disparity(y0, cfg.max_disp)
+    return jax.lax.stop_gradient(dini) + cfg.residual_scale * y0
+
+
+def initial_target(cfg: ModelConfig, cond: jax.Array) -> jax.Array:
+    """The initial map in the diffusion's space at the U-Net's size, from a condition
+    [N, h, w, C]: norm(D_ini) (its last channel) or, for the residual, zeros."""
+    if cfg.target == "disparity":
+        return cond[..., -1]
+    return jnp.zeros(cond.shape[:-1], cond.dtype)
 
 
 def _init_inputs(cfg: ModelConfig, height: int, width: int, batch: int):

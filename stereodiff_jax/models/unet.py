@@ -11,11 +11,13 @@ refined map starts equal to the initial one.
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from typing import Any, Sequence
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+
+from stereodiff_jax.models.layers import checkpoint_policy
 
 
 def timestep_embedding(j: jax.Array, dim: int) -> jax.Array:
@@ -31,16 +33,19 @@ def timestep_embedding(j: jax.Array, dim: int) -> jax.Array:
 class ResBlock(nn.Module):
     channels: int
     groups: int
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, x, emb):
-        h = nn.Conv(self.channels, (3, 3), padding="SAME", name="conv1")(
-            nn.swish(nn.GroupNorm(self.groups, name="norm1")(x)))
-        h = h + nn.Dense(self.channels, name="emb")(nn.swish(emb))[:, None, None, :]
-        h = nn.Conv(self.channels, (3, 3), padding="SAME", name="conv2")(
-            nn.swish(nn.GroupNorm(self.groups, name="norm2")(h)))
+        dt = self.dtype
+        # GroupNorm computes its statistics in float32 whatever dt is (Flax's _compute_stats).
+        h = nn.Conv(self.channels, (3, 3), padding="SAME", dtype=dt, name="conv1")(
+            nn.swish(nn.GroupNorm(self.groups, dtype=dt, name="norm1")(x)))
+        h = h + nn.Dense(self.channels, dtype=dt, name="emb")(nn.swish(emb))[:, None, None, :]
+        h = nn.Conv(self.channels, (3, 3), padding="SAME", dtype=dt, name="conv2")(
+            nn.swish(nn.GroupNorm(self.groups, dtype=dt, name="norm2")(h)))
         if x.shape[-1] != self.channels:
-            x = nn.Conv(self.channels, (1, 1), name="skip")(x)
+            x = nn.Conv(self.channels, (1, 1), dtype=dt, name="skip")(x)
         return x + h
 
 
@@ -48,16 +53,20 @@ class SelfAttention(nn.Module):
     """One-head softmax attention over all tokens, with a residual."""
 
     groups: int
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, x):
         B, H, W, C = x.shape
-        h = nn.GroupNorm(self.groups, name="norm")(x)
-        qkv = nn.Conv(3 * C, (1, 1), name="qkv")(h).reshape(B, H * W, 3, C)
+        dt = self.dtype
+        h = nn.GroupNorm(self.groups, dtype=dt, name="norm")(x)
+        qkv = nn.Conv(3 * C, (1, 1), dtype=dt, name="qkv")(h).reshape(B, H * W, 3, C)
         q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
-        att = jax.nn.softmax(jnp.einsum("bqc,bkc->bqk", q, k) / math.sqrt(C), axis=-1)
-        out = jnp.einsum("bqk,bkc->bqc", att, v).reshape(B, H, W, C)
-        return x + nn.Conv(C, (1, 1), name="proj")(out)
+        # Float32 island: the logits and their softmax over all tokens.
+        logits = jnp.einsum("bqc,bkc->bqk", q, k, preferred_element_type=jnp.float32)
+        att = jax.nn.softmax(logits / math.sqrt(C), axis=-1)
+        out = jnp.einsum("bqk,bkc->bqc", att.astype(dt), v).reshape(B, H, W, C)
+        return x + nn.Conv(C, (1, 1), dtype=dt, name="proj")(out)
 
 
 class ConditionalUNet(nn.Module):
@@ -70,6 +79,8 @@ class ConditionalUNet(nn.Module):
     time_dim: int = 32
     time_hidden: int = 128
     remat: bool = False
+    dtype: Any = jnp.float32
+    remat_policy: str = "nothing"
 
     @nn.compact
     def __call__(self, y, j, cond):
@@ -81,37 +92,42 @@ class ConditionalUNet(nn.Module):
                              f"(pad with geometry.pad_to_multiple)")
         if j.shape != (N,):
             raise ValueError(f"j must have shape ({N},), got {j.shape}")
+        dt = self.dtype
+        # The schedule index's embedding is computed in float32 (sin of j up to 999 needs the
+        # digits), then the MLP runs in the compute dtype.
         emb = timestep_embedding(j, self.time_dim)
-        emb = nn.Dense(self.time_hidden, name="time0")(emb)
-        emb = nn.Dense(self.time_hidden, name="time1")(nn.swish(emb))
-        block = nn.remat(ResBlock) if self.remat else ResBlock
+        emb = nn.Dense(self.time_hidden, dtype=dt, name="time0")(emb)
+        emb = nn.Dense(self.time_hidden, dtype=dt, name="time1")(nn.swish(emb))
+        block = (nn.remat(ResBlock, policy=checkpoint_policy(self.remat_policy))
+                 if self.remat else ResBlock)
 
-        x = jnp.concatenate([y[..., None].astype(cond.dtype), cond], axis=-1)
-        hcur = nn.Conv(self.base_channels, (3, 3), padding="SAME", name="stem")(x)
+        x = jnp.concatenate([y[..., None].astype(dt), cond.astype(dt)], axis=-1)
+        hcur = nn.Conv(self.base_channels, (3, 3), padding="SAME", dtype=dt, name="stem")(x)
         skips = [hcur]
         for li, mult in enumerate(self.channel_mults):
             ch = self.base_channels * mult
             for bi in range(self.res_blocks):
-                hcur = block(ch, self.groups, name=f"down{li}_{bi}")(hcur, emb)
+                hcur = block(ch, self.groups, dt, name=f"down{li}_{bi}")(hcur, emb)
                 skips.append(hcur)
             if li != levels - 1:
                 hcur = nn.Conv(hcur.shape[-1], (3, 3), strides=2, padding=((1, 1), (1, 1)),
-                               name=f"downsample{li}")(hcur)
+                               dtype=dt, name=f"downsample{li}")(hcur)
                 skips.append(hcur)
         ch = hcur.shape[-1]
-        hcur = block(ch, self.groups, name="mid0")(hcur, emb)
-        hcur = SelfAttention(self.groups, name="mid_attn")(hcur)
-        hcur = block(ch, self.groups, name="mid1")(hcur, emb)
+        hcur = block(ch, self.groups, dt, name="mid0")(hcur, emb)
+        hcur = SelfAttention(self.groups, dt, name="mid_attn")(hcur)
+        hcur = block(ch, self.groups, dt, name="mid1")(hcur, emb)
         for li in reversed(range(levels)):
             ch = self.base_channels * self.channel_mults[li]
             for bi in range(self.res_blocks + 1):
-                hcur = block(ch, self.groups, name=f"up{li}_{bi}")(
+                hcur = block(ch, self.groups, dt, name=f"up{li}_{bi}")(
                     jnp.concatenate([hcur, skips.pop()], axis=-1), emb)
             if li != 0:
                 n_, hh, ww, cc = hcur.shape
                 hcur = jax.image.resize(hcur, (n_, 2 * hh, 2 * ww, cc), method="nearest")
-                hcur = nn.Conv(cc, (3, 3), padding="SAME", name=f"upsample{li}")(hcur)
-        hcur = nn.swish(nn.GroupNorm(self.groups, name="out_norm")(hcur))
+                hcur = nn.Conv(cc, (3, 3), padding="SAME", dtype=dt, name=f"upsample{li}")(hcur)
+        hcur = nn.swish(nn.GroupNorm(self.groups, dtype=dt, name="out_norm")(hcur))
+        # Float32 island: the one-channel output is y0_hat, the sampler's float32 state.
         out = nn.Conv(1, (3, 3), padding="SAME", kernel_init=nn.initializers.zeros,
-                      name="out")(hcur)
+                      dtype=jnp.float32, name="out")(hcur)
         return out[..., 0]

@@ -1,0 +1,81 @@
+"""The training-memory estimate (stereodiff_jax.memory) and benchmarks/gpu_check.py's CPU path."""
+
+import json
+import os
+import sys
+
+import jax
+import jax.numpy as jnp
+import pytest
+
+from stereodiff_jax import memory
+from stereodiff_jax.config_utils import load_config
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def test_largest_op_bytes_counts_inputs_and_outputs_of_the_biggest_equation():
+    def f(x, w):
+        h = x @ w  # [8, 32] @ [32, 64] -> [8, 64]: (256 + 2048 + 512) * 4 bytes
+        return jnp.sum(jnp.tanh(h))
+
+    jaxpr = jax.make_jaxpr(f)(jnp.zeros((8, 32)), jnp.zeros((32, 64)))
+    assert memory.largest_op_bytes(jaxpr.jaxpr) == (8 * 32 + 32 * 64 + 8 * 64) * 4
+    # equations inside a sub-program (here a jit) are seen too
+    jaxpr2 = jax.make_jaxpr(lambda x, w: jax.jit(f)(x, w))(jnp.zeros((8, 32)), jnp.zeros((32, 64)))
+    assert memory.largest_op_bytes(jaxpr2.jaxpr) >= (8 * 32 + 32 * 64 + 8 * 64) * 4
+
+
+@pytest.fixture(scope="module")
+def table():
+    c = load_config("configs/smoke.py")
+    return {r["setting"]: r for r in memory.settings_table(c, 1, 64, 128, flops=False)}
+
+
+def test_estimate_state_is_parameters_gradients_adam_and_ema(table):
+    from stereodiff_jax import train_step as step_lib
+    from stereodiff_jax.models.stereodiffuer import count_params
+
+    c = load_config("configs/smoke.py")
+    st = jax.eval_shape(lambda k: step_lib.create_train_state(c, k), jax.random.PRNGKey(0))
+    n = count_params(st.params)
+    # params + grads + Adam mu, nu + EMA, float32; the batch: 2 uint8 images, disp, valid
+    expected = 5 * n * 4 + 64 * 128 * (3 + 3 + 4 + 1) + 4 + 4  # + Adam's count + inject step
+    got = table["float32"]["state_gb"] * 1e9
+    assert abs(got - expected) < 64, (got, expected)
+
+
+def test_bfloat16_and_remat_each_shrink_the_saved_activations(table):
+    f32 = table["float32"]["saved_residuals_gb"]
+    assert table["bfloat16"]["saved_residuals_gb"] < 0.8 * f32
+    assert table["float32 + remat"]["saved_residuals_gb"] < 0.8 * f32
+    both = table["bfloat16 + remat"]
+    assert both["saved_residuals_gb"] < min(table["bfloat16"]["saved_residuals_gb"],
+                                            table["float32 + remat"]["saved_residuals_gb"])
+    for r in table.values():
+        assert r["estimated_peak_gb"] == pytest.approx(
+            r["saved_residuals_gb"] + r["state_gb"] + r["transient_gb"])
+        assert r["six_loss_terms"] is False  # the smoke config refines the finest scale only
+
+
+def test_gpu_check_tiny_writes_every_section(tmp_path):
+    sys.path.insert(0, os.path.join(REPO, "benchmarks"))
+    try:
+        import gpu_check
+    finally:
+        sys.path.pop(0)
+    out = tmp_path / "check.json"
+    gpu_check.main(["--tiny", "--out", str(out), "--steps", "4", "--repeats", "1"])
+    rep = json.loads(out.read_text())
+    assert set(rep) == {"device", "predict", "train_step"}
+    assert rep["device"]["backend"] == jax.default_backend()
+    for dtype in ("float32", "bfloat16"):
+        rows = rep["predict"]["by_dtype"][dtype]
+        assert set(rows) == {"4"} and rows["4"]["indices"] == [0, 88, 355, 800]
+        assert all(r["seconds"] > 0 and r["tflops"] > 0 for r in rows.values())
+    assert rep["predict"]["padded"] == [64, 128]
+    for row in rep["train_step"]["settings"].values():
+        assert row["seconds"] > 0 and row["tflops"] > 0
+        assert row["estimate"]["estimated_peak_gb"] > 0
+        # CPU devices report no memory stats; accelerators report the peak
+        assert (row["peak_bytes_in_use"] is None) == (jax.default_backend() == "cpu")

@@ -1,0 +1,128 @@
+"""bfloat16 compute (model.compute_dtype): training follows float32, predict stays close,
+and what must stay float32 does (parameters, gradients, optimiser state, the sampler)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from stereodiff_jax import inference
+from stereodiff_jax import train_step as step_lib
+from stereodiff_jax.config_utils import load_config
+from stereodiff_jax.data.synthetic import SyntheticStereo
+
+STEPS = 20
+# Measured on this CPU (20 smoke steps, the same batches and keys, bfloat16 + remat against
+# float32): the relative difference of a step's loss grew from 0.09 % at step 1 to at most
+# 5.0 % (step 12), mean 1.2 %; the bounds leave room for other backends' rounding.
+LOSS_MAX_REL = 0.10
+LOSS_MEAN_REL = 0.03
+
+
+def _config(dtype):
+    """The smoke config; "bfloat16" is gpu_check's 24 GB setting (bfloat16 + remat; remat
+    changes memory, not the arithmetic), so the session's compilation cache serves both."""
+    c = load_config("configs/smoke.py")
+    c.model.compute_dtype = dtype
+    c.model.remat = dtype == "bfloat16"
+    c.train.num_steps = STEPS
+    return c
+
+
+def _batches(n):
+    src = SyntheticStereo(size=n, height=64, width=128, max_disp=64, seed=3)
+    out = []
+    for i in range(n):
+        s = src[i]
+        out.append({"left": s["left"][None], "right": s["right"][None],
+                    "disp": s["disp"][None].astype(np.float32),
+                    "valid": np.isfinite(s["disp"])[None] & (s["disp"][None] > 0)})
+    return out
+
+
+@pytest.fixture(scope="module")
+def curves():
+    batches = _batches(STEPS)
+    result = {}
+    for dtype in ("float32", "bfloat16"):
+        c = _config(dtype)
+        settings = step_lib.StepSettings.from_config(c)
+        state = step_lib.create_train_state(c, jax.random.PRNGKey(0))
+        step = step_lib.jit_train_step(settings)
+        losses = []
+        for i, b in enumerate(batches):
+            state, m = step(state, b, jax.random.PRNGKey(1))
+            losses.append(float(m["loss"]))
+        result[dtype] = (np.asarray(losses), state)
+    return result
+
+
+def test_bfloat16_training_follows_the_float32_loss_curve(curves):
+    f32, _ = curves["float32"]
+    bf16, _ = curves["bfloat16"]
+    assert np.all(np.isfinite(bf16))
+    rel = np.abs(bf16 - f32) / np.abs(f32)
+    print("relative loss differences", np.round(rel, 4).tolist(), "max", rel.max(), "mean", rel.mean())
+    assert rel.max() < LOSS_MAX_REL, rel
+    assert rel.mean() < LOSS_MEAN_REL, rel
+    # and it learns: the loss falls over the 20 steps as float32's does
+    assert bf16[-5:].mean() < bf16[:5].mean()
+
+
+def test_bfloat16_keeps_parameters_and_optimiser_state_float32(curves):
+    _, state = curves["bfloat16"]
+    leaves = jax.tree_util.tree_leaves((state.params, state.opt_state, state.ema_params))
+    floats = [x for x in leaves if jnp.issubdtype(x.dtype, jnp.floating)]
+    assert floats and all(x.dtype == jnp.float32 for x in floats)
+
+
+def test_bfloat16_runs_convolutions_in_bfloat16_and_the_sampler_in_float32():
+    c = _config("bfloat16")
+    settings = inference.SamplerSettings.from_config(c, 4)
+    variables = jax.eval_shape(lambda k: inference.init_variables(c, k), jax.random.PRNGKey(0))
+    x = jax.ShapeDtypeStruct((1, 64, 128, 3), jnp.float32)
+    keys = jax.ShapeDtypeStruct((1, 2), jnp.uint32)
+    jaxpr = jax.make_jaxpr(lambda v, l, r, k: inference.predict_padded(
+        v, l, r, k, settings=settings))(variables, x, x, keys)
+    convs = [e for e in jaxpr.eqns if e.primitive.name == "conv_general_dilated"]
+    assert convs and all(e.outvars[0].aval.dtype == jnp.bfloat16 for e in convs[:5])
+    scans = [e for e in jaxpr.eqns if e.primitive.name == "scan"]
+    assert len(scans) == 1
+    carry = scans[0].outvars[: scans[0].params["num_carry"]]
+    assert carry and all(v.aval.dtype == jnp.float32 for v in carry)
+    outs = jax.eval_shape(lambda v, l, r, k: inference.predict_padded(
+        v, l, r, k, settings=settings), variables, x, x, keys)
+    assert all(o.dtype == jnp.float32 for o in outs)
+
+
+# predict of the shipped weights on the bundled Motorcycle pair (quarter size, 185 x 125),
+# bfloat16 vs float32. Measured on this CPU: mean |bf16 - f32| 0.027 px, EPE 2.080 vs
+# 2.061 px.
+PREDICT_MEAN_ABS_PX = 0.15
+PREDICT_EPE_DELTA_PX = 0.1
+
+
+def test_bfloat16_predict_stays_close_to_float32_on_the_bundled_pair():
+    import cv2
+
+    from stereodiff_jax.data.datasets import BundledMiddlebury
+    from stereodiff_jax.checkpoint import restore_variables
+
+    variables, config = restore_variables("weights/small_synthetic")
+    s = BundledMiddlebury()[0]
+    quarter = lambda a: cv2.resize(a, (a.shape[1] // 4, a.shape[0] // 4),  # noqa: E731
+                                   interpolation=cv2.INTER_AREA)
+    left, right = quarter(s["left"]), quarter(s["right"])
+    gt = cv2.resize(s["disp"], (left.shape[1], left.shape[0]),
+                    interpolation=cv2.INTER_NEAREST) / 4.0
+    maps = {}
+    for dtype in ("float32", "bfloat16"):
+        c = config.copy_and_resolve_references()
+        c.model.compute_dtype = dtype
+        maps[dtype] = inference.predict(variables, left, right, config=c, num_steps=4).refined
+    valid = np.isfinite(gt) & (gt > 0)
+    epe = {k: float(np.abs(v - gt)[valid].mean()) for k, v in maps.items()}
+    diff = float(np.abs(maps["bfloat16"] - maps["float32"]).mean())
+    print("predict bf16 vs f32: mean abs", diff, "EPE", epe)
+    assert diff < PREDICT_MEAN_ABS_PX, (diff, epe)
+    assert abs(epe["bfloat16"] - epe["float32"]) < PREDICT_EPE_DELTA_PX, epe

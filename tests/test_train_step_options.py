@@ -1,0 +1,130 @@
+"""Training inputs that emulate the sampler (train_step._sampler_input) against a NumPy
+re-derivation of the deterministic reverse chain, and the residual target's round trip."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from stereodiff_jax import schedule as sched_lib
+from stereodiff_jax import train_step as step_lib
+from stereodiff_jax.config_utils import load_config, model_config
+from stereodiff_jax.models.stereodiffuer import (
+    StereoDiffuer,
+    diffusion_target,
+    disparity_from_target,
+    init_model_variables,
+)
+
+INDICES = (0, 88, 355, 800)
+
+
+def _model_and_condition():
+    c = load_config("configs/smoke.py")
+    c.model.target = "residual"
+    c.model.residual_scale = 8.0
+    cfg = model_config(c)
+    v = init_model_variables(cfg, jax.random.PRNGKey(0), 64, 128)
+    # The U-Net's last conv starts at zero (refined = initial); give it weights so that every
+    # call of the chain changes the state.
+    out = v["params"]["unet"]["out"]
+    out["kernel"] = 0.3 * jax.random.normal(jax.random.PRNGKey(1), out["kernel"].shape)
+    model = StereoDiffuer(cfg)
+    x = jax.random.uniform(jax.random.PRNGKey(2), (1, 64, 128, 3), minval=-1, maxval=1)
+    cond = model.apply(v, x, jnp.roll(x, -3, axis=2)).condition[-1]
+    return c, cfg, model, v, cond
+
+
+def test_chain_inputs_equal_the_reverse_chain_at_every_index():
+    c, cfg, model, v, cond = _model_and_condition()
+    n = len(INDICES)
+    cond4 = jnp.concatenate([cond] * n, axis=0)
+    pos = jnp.arange(n, dtype=jnp.int32)  # one example per sampler position
+    eps = jax.random.normal(jax.random.PRNGKey(3), cond4.shape[:-1])
+    schedule = sched_lib.cosine_schedule(1000, 0.008)
+    settings = step_lib.StepSettings(model=cfg, sampler_indices=INDICES, sampler_index_fraction=1.0,
+                                     sampler_inputs=True, sampler_chain=True, start="dini")
+    got = np.asarray(jax.jit(lambda v: step_lib._sampler_input(
+        model, v, schedule, settings, jnp.zeros_like(eps), cond4, jnp.asarray(INDICES), pos,
+        eps))(v))
+
+    den = jax.jit(lambda y, j: model.apply(v, y, jnp.full((n,), j, jnp.int32), cond4,
+                                           method=StereoDiffuer.denoise))
+    abar = np.asarray(schedule.alpha_bar, np.float64)
+    desc = sorted(INDICES, reverse=True)
+    # start "dini" of the residual target: the initial map is residual 0, noised to 800
+    y = np.sqrt(1.0 - abar[desc[0]]) * np.asarray(eps, np.float64)
+    states = [y]
+    for jc, jn in zip(desc[:-1], desc[1:]):
+        y0 = np.clip(np.asarray(den(jnp.asarray(y, jnp.float32), jc), np.float64), -1, 1)
+        eps_hat = (y - np.sqrt(abar[jc]) * y0) / np.sqrt(1.0 - abar[jc])
+        y = np.sqrt(abar[jn]) * y0 + np.sqrt(1.0 - abar[jn]) * eps_hat
+        states.append(y)
+    for p in range(n):  # example p sits at INDICES[p], reached after n - 1 - p steps
+        np.testing.assert_allclose(got[p], states[n - 1 - p][p], atol=2e-5)
+    # the chain moved: the inputs at different indices differ
+    assert np.abs(got[0] - got[n - 1]).mean() > 1e-3
+
+
+def test_residual_target_round_trip_and_clip():
+    c = load_config("configs/smoke.py")
+    c.model.target = "residual"
+    c.model.residual_scale = 8.0
+    cfg = model_config(c)
+    dini = jnp.asarray([[10.0, 20.0, 30.0]])
+    gt = jnp.asarray([[12.0, 20.0, 50.0]])
+    y = diffusion_target(cfg, gt, dini)
+    np.testing.assert_allclose(y, [[0.25, 0.0, 1.0]])  # (gt - dini) / 8, clipped at 1
+    np.testing.assert_allclose(disparity_from_target(cfg, y, dini), [[12.0, 20.0, 38.0]])
+    # the paper's target: norm(D) = 2 D / max_disp - 1, independent of D_ini
+    c.model.target = "disparity"
+    cfg2 = model_config(c)
+    np.testing.assert_allclose(diffusion_target(cfg2, gt, dini), 2 * gt / 64 - 1, rtol=1e-6)
+    np.testing.assert_allclose(disparity_from_target(cfg2, 2 * gt / 64 - 1, dini), gt, rtol=1e-6)
+
+
+def test_trainable_refinement_holds_the_stereo_part_exactly():
+    c = load_config("configs/smoke.py")
+    c.train.trainable = "refinement"
+    c.train.warmup_steps = 0
+    settings = step_lib.StepSettings.from_config(c)
+    state = step_lib.create_train_state(c, jax.random.PRNGKey(0))
+    rng = np.random.default_rng(0)
+    batch = {"left": rng.integers(0, 255, (1, 64, 128, 3), dtype=np.uint8),
+             "right": rng.integers(0, 255, (1, 64, 128, 3), dtype=np.uint8),
+             "disp": rng.uniform(1, 40, (1, 64, 128)).astype(np.float32),
+             "valid": np.ones((1, 64, 128), bool)}
+    before = jax.tree_util.tree_map(np.asarray, state.params)
+    step = jax.jit(lambda s, b: step_lib.train_step(s, b, jax.random.PRNGKey(1),
+                                                    settings=settings))
+    # two steps: the first moves only the U-Net's zero-initialised last conv, which then
+    # passes gradients to everything before it
+    new, _ = step(*step(state, batch)[:1], batch)
+    for name, tree in new.params.items():
+        moved = max(float(np.abs(np.asarray(a) - b).max()) for a, b in zip(
+            jax.tree_util.tree_leaves(tree), jax.tree_util.tree_leaves(before[name])))
+        if name in step_lib.REFINEMENT_MODULES:
+            assert moved > 0, name
+        else:
+            assert moved == 0.0, name
+
+
+def test_warp_right_samples_linearly_and_the_condition_carries_the_photometric_error():
+    from stereodiff_jax.models.regression import resize_map
+    from stereodiff_jax.models.stereodiffuer import warp_right
+
+    r = jnp.broadcast_to(jnp.arange(10.0)[None, None, :, None], (1, 2, 10, 1))
+    # x - 2.5: column 5 reads 2.5; columns left of 2.5 read column 0 (clamped)
+    np.testing.assert_allclose(warp_right(r, jnp.full((1, 2, 10), 2.5))[0, 0, :, 0],
+                               [0, 0, 0, 0.5, 1.5, 2.5, 3.5, 4.5, 5.5, 6.5])
+    c = load_config("configs/smoke.py")
+    c.model.cond_warp = True
+    cfg = model_config(c)
+    v = init_model_variables(cfg, jax.random.PRNGKey(0), 64, 128)
+    left = jax.random.uniform(jax.random.PRNGKey(2), (1, 64, 128, 3), minval=-1, maxval=1)
+    right = jnp.roll(left, -3, axis=2)
+    out = StereoDiffuer(cfg).apply(v, left, right)
+    cc = cfg.cond_channels + 3 * cfg.cond_image
+    assert out.condition.shape[-1] == cc + 3 + 1
+    expect = left - warp_right(right, out.disp_init[-1])
+    np.testing.assert_allclose(out.condition[-1, ..., cc:cc + 3], resize_map(expect, 64, 128),
+                               atol=1e-5)
