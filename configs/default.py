@@ -33,6 +33,8 @@ def get_config() -> ml_collections.ConfigDict:
     m.sap_scale_by_n = False
     m.use_ssb = True  # spatial saliency block (Table 2 ablation)
     m.use_csb = True  # channel saliency block (Table 2 ablation)
+    m.attention = "sap"  # S from layer4: "sap" | "none" | "se" | "cbam" | "gc" | "nonlocal" (ablation)
+    m.scales = 3  # cost-volume pyramid: 3 (H/16, H/8, H/4), 2 (H/8, H/4), 1 (H/4 only) (ablation)
     m.key_dim = 32  # cross-attention query/key width
     m.num_heads = 4  # cross-attention heads
     m.cond_channels = 32  # channels of C' in the condition (plus 1 for norm(D_ini))

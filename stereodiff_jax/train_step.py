@@ -76,6 +76,16 @@ class StepSettings:
             raise ValueError(f"diffusion.train_refine_scales must be distinct values of (0, 1, 2), "
                              f"got {scales}")
         t = config.train
+        # With fewer pyramid scales (model.scales = K < 3) the config's indices and weights
+        # (written for three scales, 0 coarsest) are re-indexed from the finest: scale k of
+        # the three is k - (3 - K) of the K that exist; scales that do not exist are dropped.
+        n_scales = int(config.model.get("scales", 3))
+        drop = 3 - n_scales
+        scales = tuple(k - drop for k in scales if k >= drop)
+        if not scales:
+            raise ValueError(f"diffusion.train_refine_scales {tuple(config.diffusion.train_refine_scales)} "
+                             f"names none of the {n_scales} scales that exist (model.scales)")
+        weights = tuple(float(w) for w in t.loss_weights)[drop:]
         for field in ("init_loss", "refine_loss"):
             if t.get(field, "mse") not in LOSSES:
                 raise ValueError(f"train.{field} must be one of {LOSSES}, got {t.get(field)!r}")
@@ -92,7 +102,7 @@ class StepSettings:
                    num_timesteps=int(config.diffusion.num_timesteps),
                    cosine_s=float(config.diffusion.cosine_s),
                    refine_scales=scales,
-                   loss_weights=tuple(float(w) for w in t.loss_weights),
+                   loss_weights=weights,
                    init_loss=str(t.get("init_loss", "mse")),
                    refine_loss=str(t.get("refine_loss", "mse")),
                    ema_decay=decay,

@@ -22,6 +22,7 @@ import numpy as np
 
 from stereodiff_jax.models.aggregation import Gamma, coarse_to_fine
 from stereodiff_jax.models.attention import ConfidenceCrossAttention
+from stereodiff_jax.models.attention_modules import ATTENTIONS, make_attention
 from stereodiff_jax.models.cost_volume import avg_pool, combined_volume
 from stereodiff_jax.models.features import FeatureExtractor
 from stereodiff_jax.models.layers import REMAT_POLICIES
@@ -58,6 +59,12 @@ class ModelConfig:
     sap_scale_by_n: bool = False
     use_ssb: bool = True
     use_csb: bool = True
+    # The module that turns layer4 into S (issue 8, Table "attention mechanisms"): "sap"
+    # (the paper's), "none" (S = F), "se", "cbam", "gc" or "nonlocal" (attention_modules).
+    attention: str = "sap"
+    # Cost-volume pyramid scales (Table "ablation results"): 3 = H/16, H/8, H/4 (the paper);
+    # 2 = H/8, H/4; 1 = the finest (H/4, "Large") only. Loss weights are taken from the finest.
+    scales: int = 3
     key_dim: int = 32
     num_heads: int = 4
     cond_channels: int = 32
@@ -114,6 +121,10 @@ class ModelConfig:
             raise ValueError(f"target must be 'disparity' or 'residual', got {self.target!r}")
         if not self.residual_scale > 0:
             raise ValueError(f"residual_scale must be positive (px), got {self.residual_scale}")
+        if self.attention not in ATTENTIONS:
+            raise ValueError(f"attention must be one of {ATTENTIONS}, got {self.attention!r}")
+        if self.scales not in (1, 2, 3):
+            raise ValueError(f"scales must be 1, 2 or 3, got {self.scales}")
         if self.remat_policy not in REMAT_POLICIES:
             raise ValueError(f"remat_policy must be one of {REMAT_POLICIES}, got "
                              f"{self.remat_policy!r}")
@@ -148,7 +159,7 @@ class ModelConfig:
 class StereoOutputs:
     """What the network returns, the same structure in training and evaluation."""
 
-    disp_init: jax.Array  # [K=3, B, H, W] initial disparities, full-res pixels, k=0 coarsest
+    disp_init: jax.Array  # [K, B, H, W] initial disparities (K = model.scales), px, k=0 coarsest
     confidence: tuple  # K arrays [B, H/2^(s+1), W/2^(s+1)]: peak probability per scale
     condition: jax.Array  # [K, B, H/r, W/r, cond_channels (+ 3) + 1]: Cat(C'^k, [left], norm(D_ini^k))
     saliency: Optional[jax.Array]  # [B, H/4, W/4, sap_channels]: the SAP map S of the left
@@ -165,8 +176,11 @@ class StereoDiffuer(nn.Module):
                                          c.concat_channels, c.concat_hidden, c.norm, dt,
                                          c.remat)
         self.gammas = [Gamma(c.gamma_channels, c.conv3d_impl, c.remat, c.norm, dt,
-                             c.remat_policy, name=f"gamma{k}") for k in range(NUM_SCALES)]
-        self.sap = SAP(c.sap_channels, c.sap_scale_by_n, c.use_ssb, c.use_csb, dt)
+                             c.remat_policy, name=f"gamma{k}") for k in range(c.scales)]
+        if c.attention == "sap":
+            self.sap = SAP(c.sap_channels, c.sap_scale_by_n, c.use_ssb, c.use_csb, dt)
+        elif c.attention != "none":
+            self.attention = make_attention(c.attention, dt)
         self.cross_attention = ConfidenceCrossAttention(c.key_dim, c.num_heads, c.cond_channels,
                                                         c.attention_residual, dt)
         # C' has no prescribed scale in the paper; its raw magnitude follows S, which grows
@@ -190,9 +204,10 @@ class StereoDiffuer(nn.Module):
         gl, gr = g[:B], g[B:]
         cl, cr = cf[:B], cf[B:]
 
+        K = c.scales
         volumes = []
-        for k in range(NUM_SCALES):  # k = 0 coarsest (pool 4) ... 2 finest (pool 1)
-            f = 2 ** (NUM_SCALES - 1 - k)
+        for k in range(K):  # k = 0 coarsest (pool 2^(K-1)) ... K - 1 finest (pool 1)
+            f = 2 ** (K - 1 - k)
             dk = c.max_disp // (4 * f)
             volumes.append(combined_volume(avg_pool(gl, f), avg_pool(gr, f), avg_pool(cl, f),
                                            avg_pool(cr, f), dk, c.num_groups))
@@ -209,29 +224,34 @@ class StereoDiffuer(nn.Module):
         parts, s = [], None
         if c.condition == "dini_and_cprime":
             feat = l4[:B] if c.sap_input == "l4" else gl
-            s = self.sap(feat)  # [B, H/4, W/4, C]
+            if c.attention == "sap":
+                s = self.sap(feat)  # [B, H/4, W/4, C]
+            elif c.attention == "none":
+                s = feat
+            else:
+                s = self.attention(feat)
             h4, w4 = s.shape[1], s.shape[2]
             # One cross-attention call for the three confidence maps (scales stacked on batch).
             conf_q = jnp.concatenate([resize_map(p, h4, w4) for p in conf], axis=0)
-            s_rep = jnp.concatenate([s] * NUM_SCALES, axis=0)
+            s_rep = jnp.concatenate([s] * K, axis=0)
             cprime = self.cross_attention(s_rep, conf_q)  # [K B, h4, w4, cond]
             if self.cond_layer_norm is not None:
                 cprime = self.cond_layer_norm(cprime.astype(jnp.float32))
             cprime = cprime.astype(jnp.float32)  # the condition is float32 (small; see denoise)
-            parts.append(resize_map(cprime, hr, wr).reshape(NUM_SCALES, B, hr, wr, -1))
+            parts.append(resize_map(cprime, hr, wr).reshape(K, B, hr, wr, -1))
         dini = jax.lax.stop_gradient(disp_init) if c.stop_grad_dini else disp_init
-        dnorm = normalize_disparity(dini, c.max_disp).reshape(NUM_SCALES * B, H, W)
-        dnorm = resize_map(dnorm, hr, wr).reshape(NUM_SCALES, B, hr, wr, 1)
+        dnorm = normalize_disparity(dini, c.max_disp).reshape(K * B, H, W)
+        dnorm = resize_map(dnorm, hr, wr).reshape(K, B, hr, wr, 1)
         if c.cond_image:
             # Ours, off in the paper's config: the left image at the U-Net's resolution in the
             # condition, the only full-resolution cue of where edges are (C' is H/4 upsampled).
             img = resize_map(left.astype(jnp.float32), hr, wr)
-            parts.append(jnp.broadcast_to(img[None], (NUM_SCALES,) + img.shape))
+            parts.append(jnp.broadcast_to(img[None], (K,) + img.shape))
         if c.cond_warp:
             lr_ = resize_map(left.astype(jnp.float32), hr, wr)
             rr_ = resize_map(right.astype(jnp.float32), hr, wr)
-            d_r = resize_map(jax.lax.stop_gradient(dini).reshape(NUM_SCALES * B, H, W), hr, wr)
-            d_r = d_r.reshape(NUM_SCALES, B, hr, wr) * (wr / W)  # px at the U-Net's width
+            d_r = resize_map(jax.lax.stop_gradient(dini).reshape(K * B, H, W), hr, wr)
+            d_r = d_r.reshape(K, B, hr, wr) * (wr / W)  # px at the U-Net's width
             warped = jax.vmap(lambda d: warp_right(rr_, d))(d_r)  # [K, B, hr, wr, 3]
             parts.append(lr_[None] - warped)
         condition = jnp.concatenate(parts + [dnorm], axis=-1)  # norm(D_ini) stays last
@@ -337,7 +357,7 @@ def count_params(tree) -> int:
 COMPONENTS = {
     "backbone": ("features",),
     "regularization": tuple(f"gamma{k}" for k in range(NUM_SCALES)),
-    "sap_attention": ("sap", "cross_attention", "cond_norm"),
+    "sap_attention": ("sap", "attention", "cross_attention", "cond_norm"),
     "unet": ("unet",),
 }
 

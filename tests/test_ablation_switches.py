@@ -1,0 +1,167 @@
+"""The ablation switches of issue 8: attention modules against NumPy versions of their
+papers' equations, the pyramid switch's scales and loss terms, and every switch tracing
+a full training step."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from stereodiff_jax import train_step as step_lib
+from stereodiff_jax.config_utils import load_config
+from stereodiff_jax.models import attention_modules as am
+
+
+def _np_sigmoid(x):
+    return 1.0 / (1.0 + np.exp(-x))
+
+
+def _np_softmax(x, axis):
+    e = np.exp(x - x.max(axis=axis, keepdims=True))
+    return e / e.sum(axis=axis, keepdims=True)
+
+
+def _dense(p, x):
+    return x @ np.asarray(p["kernel"], np.float64) + np.asarray(p["bias"], np.float64)
+
+
+def _conv1x1(p, x):
+    return np.einsum("bhwc,co->bhwo", x, np.asarray(p["kernel"], np.float64)[0, 0]) + np.asarray(
+        p["bias"], np.float64)
+
+
+def _randomised(module, f):
+    v = module.init(jax.random.PRNGKey(0), f)
+    # every parameter random (the non-local output conv starts at zero)
+    leaves, tree = jax.tree_util.tree_flatten(v)
+    keys = jax.random.split(jax.random.PRNGKey(1), len(leaves))
+    leaves = [0.3 * jax.random.normal(k, x.shape) for k, x in zip(keys, leaves)]
+    v = jax.tree_util.tree_unflatten(tree, leaves)
+    return v, np.asarray(module.apply(v, f), np.float64), jax.tree_util.tree_map(np.asarray, v)[
+        "params"]
+
+
+F = jax.random.normal(jax.random.PRNGKey(5), (2, 6, 10, 32))
+FN = np.asarray(F, np.float64)
+
+
+def test_se_matches_squeeze_and_excitation():
+    _, out, p = _randomised(am.SE(), F)
+    z = FN.mean(axis=(1, 2))
+    s = _np_sigmoid(_dense(p["fc2"], np.maximum(_dense(p["fc1"], z), 0)))
+    np.testing.assert_allclose(out, FN * s[:, None, None, :], rtol=1e-4, atol=1e-5)
+
+
+def test_cbam_matches_channel_then_spatial_attention():
+    _, out, p = _randomised(am.CBAM(), F)
+    mlp = lambda v: _dense(p["fc2"], np.maximum(_dense(p["fc1"], v), 0))  # noqa: E731
+    mc = _np_sigmoid(mlp(FN.mean(axis=(1, 2))) + mlp(FN.max(axis=(1, 2))))
+    f1 = FN * mc[:, None, None, :]
+    pooled = np.stack([f1.mean(-1), f1.max(-1)], -1)  # [B, h, w, 2]
+    k = np.asarray(p["spatial"]["kernel"], np.float64)  # [7, 7, 2, 1]
+    padded = np.pad(pooled, ((0, 0), (3, 3), (3, 3), (0, 0)))
+    B, h, w, _ = pooled.shape
+    conv = np.zeros((B, h, w))
+    for a in range(7):
+        for b in range(7):
+            conv += np.einsum("bhwc,c->bhw", padded[:, a:a + h, b:b + w], k[a, b, :, 0])
+    ms = _np_sigmoid(conv + float(p["spatial"]["bias"][0]))
+    np.testing.assert_allclose(out, f1 * ms[..., None], rtol=1e-4, atol=1e-5)
+
+
+def test_gc_block_matches_global_context():
+    _, out, p = _randomised(am.GCBlock(), F)
+    B, h, w, C = FN.shape
+    a = _np_softmax(_conv1x1(p["key"], FN).reshape(B, h * w), axis=1)
+    ctx = np.einsum("bnc,bn->bc", FN.reshape(B, h * w, C), a)
+    t = _dense(p["transform1"], ctx)
+    mu, var = t.mean(-1, keepdims=True), t.var(-1, keepdims=True)
+    t = (t - mu) / np.sqrt(var + 1e-6) * p["ln"]["scale"] + p["ln"]["bias"]
+    t = _dense(p["transform2"], np.maximum(t, 0))
+    np.testing.assert_allclose(out, FN + t[:, None, None, :], rtol=1e-4, atol=1e-4)
+
+
+def test_non_local_matches_the_embedded_gaussian_block():
+    _, out, p = _randomised(am.NonLocal(), F)
+    B, h, w, C = FN.shape
+    th = _conv1x1(p["theta"], FN).reshape(B, h * w, -1)
+    ph = _conv1x1(p["phi"], FN).reshape(B, h * w, -1)
+    g = _conv1x1(p["g"], FN).reshape(B, h * w, -1)
+    att = _np_softmax(np.einsum("bnc,bmc->bnm", th, ph), axis=-1)
+    y = np.einsum("bnm,bmc->bnc", att, g).reshape(B, h, w, -1)
+    np.testing.assert_allclose(out, FN + _conv1x1(p["out"], y), rtol=1e-4, atol=1e-4)
+    # as initialised (zero output conv) the block is the identity
+    m = am.NonLocal()
+    np.testing.assert_allclose(m.apply(m.init(jax.random.PRNGKey(0), F), F), F, atol=0)
+
+
+def _abstract_step(c):
+    settings = step_lib.StepSettings.from_config(c)
+    state = jax.eval_shape(lambda k: step_lib.create_train_state(c, k), jax.random.PRNGKey(0))
+    h, w = c.train.crop_size
+    batch = {"left": jax.ShapeDtypeStruct((1, h, w, 3), jnp.uint8),
+             "right": jax.ShapeDtypeStruct((1, h, w, 3), jnp.uint8),
+             "disp": jax.ShapeDtypeStruct((1, h, w), jnp.float32),
+             "valid": jax.ShapeDtypeStruct((1, h, w), jnp.bool_)}
+    return settings, jax.eval_shape(lambda s, b: step_lib.train_step(
+        s, b, jax.random.PRNGKey(0), settings=settings), state, batch)
+
+
+@pytest.mark.parametrize("field,value", [("attention", a) for a in am.ATTENTIONS]
+                         + [("scales", 1), ("scales", 2), ("condition", "dini_only"),
+                            ("use_ssb", False), ("use_csb", False)])
+def test_every_switch_traces_a_training_step(field, value):
+    c = load_config("configs/smoke.py")
+    c.model[field] = value
+    settings, (state, metrics) = _abstract_step(c)
+    names = set(state.params)
+    K = c.model.scales
+    assert {f"gamma{k}" for k in range(K)} <= names and f"gamma{K}" not in names
+    assert ("attention" in names) == (c.model.attention not in ("sap", "none")
+                                      and c.model.condition == "dini_and_cprime")
+    assert {k for k in metrics if k.startswith("init_")} == {f"init_{k}" for k in range(K)}
+
+
+@pytest.mark.parametrize("scales,refine,expect_scales,expect_weights", [
+    (3, (0, 1, 2), (0, 1, 2), (0.5, 0.7, 1.0)),
+    (2, (0, 1, 2), (0, 1), (0.7, 1.0)),
+    (2, (2,), (1,), (0.7, 1.0)),
+    (1, (0, 1, 2), (0,), (1.0,)),
+])
+def test_pyramid_switch_reindexes_the_loss_from_the_finest(scales, refine, expect_scales,
+                                                           expect_weights):
+    c = load_config("configs/smoke.py")
+    c.model.scales = scales
+    c.diffusion.train_refine_scales = refine
+    s = step_lib.StepSettings.from_config(c)
+    assert s.refine_scales == expect_scales and s.loss_weights == expect_weights
+    _, (_, metrics) = _abstract_step(c)
+    assert {k for k in metrics if k.startswith("ref_")} == {f"ref_{k}" for k in expect_scales}
+
+
+def test_no_existing_refined_scale_is_an_error():
+    c = load_config("configs/smoke.py")
+    c.model.scales = 1
+    c.diffusion.train_refine_scales = (0,)
+    with pytest.raises(ValueError, match="names none of the 1 scales"):
+        step_lib.StepSettings.from_config(c)
+
+
+@pytest.mark.parametrize("overrides", [{"attention": "se", "scales": 1},
+                                       {"attention": "nonlocal", "scales": 2}])
+def test_switches_take_a_real_training_step(overrides):
+    c = load_config("configs/smoke.py")
+    for k, v in overrides.items():
+        c.model[k] = v
+    c.train.warmup_steps = 0
+    settings = step_lib.StepSettings.from_config(c)
+    state = step_lib.create_train_state(c, jax.random.PRNGKey(0))
+    rng = np.random.default_rng(0)
+    batch = {"left": rng.integers(0, 255, (1, 64, 128, 3), dtype=np.uint8),
+             "right": rng.integers(0, 255, (1, 64, 128, 3), dtype=np.uint8),
+             "disp": rng.uniform(1, 40, (1, 64, 128)).astype(np.float32),
+             "valid": np.ones((1, 64, 128), bool)}
+    before = np.asarray(jax.tree_util.tree_leaves(state.params["features"])[0])
+    new, m = step_lib.jit_train_step(settings)(state, batch, jax.random.PRNGKey(1))
+    assert bool(m["finite"]) and np.isfinite(float(m["loss"]))
+    assert np.abs(np.asarray(jax.tree_util.tree_leaves(new.params["features"])[0]) - before).max() > 0
