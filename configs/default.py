@@ -43,6 +43,7 @@ def get_config() -> ml_collections.ConfigDict:
     m.cond_image = False  # ours: add the left image to the condition (paper: Cat(C', D_ini) only)
     m.cond_warp = False  # ours: add left - right(x - D_ini), the initial map's photometric error
     m.condition = "dini_and_cprime"  # or "dini_only": no SAP / C' ("diffusion without SAP")
+    m.refinement = "diffusion"  # or "none" / "cnn" / "convgru" (Table "refinement strategies")
     m.norm = "batch"  # stereo-part normalisation: "batch" (GwcNet, paper) or "group" (tiny batches)
     m.unet_base = 32  # U-Net inner width
     m.unet_mults = (1, 2, 4, 8)  # width multipliers per level (H, H/2, H/4, H/8)

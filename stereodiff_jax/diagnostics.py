@@ -107,6 +107,9 @@ def diagnose(variables, config, source, *, max_pairs: Optional[int] = None,
     "teacher_forced_epe": [{index, epe}], "sensitivity_y_px": [{index, px}],
     "dependence_cprime_px", "gain": {region: initial - refined EPE}, "epe": {method: {region}}}.
     """
+    if str(config.model.get("refinement", "diffusion")) != "diffusion":
+        raise ValueError(f"the refinement diagnostics are for the diffusion refinement; this "
+                         f"config's model.refinement is {config.model.refinement!r}")
     steps = int(num_steps or config.diffusion.num_steps)
     settings = SamplerSettings.from_config(config, steps)
     D = float(config.model.max_disp)

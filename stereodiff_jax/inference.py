@@ -21,7 +21,7 @@ import numpy as np
 from stereodiff_jax import schedule as sched_lib
 from stereodiff_jax.config_utils import model_config
 from stereodiff_jax.geometry import check_stereo_pair, pad_to_multiple, unpad
-from stereodiff_jax.models.regression import resize_map
+from stereodiff_jax.models.regression import denormalize_disparity, resize_map
 from stereodiff_jax.models.stereodiffuer import (
     SIZE_MULTIPLE,
     ModelConfig,
@@ -108,6 +108,12 @@ def predict_padded(variables, left, right, keys, *, settings: SamplerSettings):
     noise = jax.vmap(lambda k: jax.random.normal(k, (1, hr, wr), jnp.float32))(keys)
     noise = jnp.broadcast_to(noise, (K, B, hr, wr))
     cond_k = jnp.broadcast_to(cond[None], (K,) + cond.shape).reshape((K * B,) + cond.shape[1:])
+    if cfg.refinement != "diffusion":
+        # The other refinement operators are deterministic: one call, no samples to spread.
+        last = model.apply(variables, cond, method=StereoDiffuer.refine)[-1]
+        refined = denormalize_disparity(resize_map(last, H, W), cfg.max_disp)
+        return (refined, out.disp_init[-1], resize_map(out.confidence[-1], H, W),
+                jnp.zeros_like(refined))
     y_init = start_state(settings, schedule, cond_k, noise.reshape(K * B, hr, wr))
 
     def denoise_fn(y, j, c):

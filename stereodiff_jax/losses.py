@@ -7,7 +7,7 @@ units, eta = (0.5, 0.7, 1.0) from coarsest to finest. Only the scales listed in
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Optional, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -52,6 +52,7 @@ def stereodiffuer_loss(
     weights: Sequence[float] = (0.5, 0.7, 1.0),
     init_loss: str = "mse",
     refine_loss: str = "mse",
+    update_weights: Optional[Sequence[float]] = None,
 ) -> tuple[jax.Array, dict]:
     """The weighted multi-scale MSE.
 
@@ -63,6 +64,8 @@ def stereodiffuer_loss(
       weights: eta_k.
       init_loss, refine_loss: the per-pixel penalty of the initial / refined terms
         ("mse", the paper's, or "smooth_l1"; see `masked_loss`).
+      update_weights: for refiners with several updates (ConvGRU): disp_ref is then
+        [T, len(refine_scales), B, H, W] and each refined term is sum_t w_t loss(update t).
 
     Returns:
       (loss, {"init_k": mse, "ref_k": mse, ...}).
@@ -70,14 +73,21 @@ def stereodiffuer_loss(
     K = disp_init.shape[0]
     if len(weights) != K:
         raise ValueError(f"{len(weights)} loss weights for {K} scales")
-    if disp_ref.shape[0] != len(refine_scales):
-        raise ValueError(f"disp_ref has {disp_ref.shape[0]} maps for scales {refine_scales}")
+    if update_weights is None:
+        disp_ref = disp_ref[None]
+        update_weights = (1.0,)
+    if disp_ref.shape[0] != len(update_weights):
+        raise ValueError(f"disp_ref has {disp_ref.shape[0]} updates for {len(update_weights)} "
+                         f"update weights")
+    if disp_ref.shape[1] != len(refine_scales):
+        raise ValueError(f"disp_ref has {disp_ref.shape[1]} maps for scales {refine_scales}")
     terms = {}
     total = 0.0
     for k in range(K):
         terms[f"init_{k}"] = masked_loss(disp_init[k], gt, valid, init_loss)
         total = total + weights[k] * terms[f"init_{k}"]
     for row, k in enumerate(refine_scales):
-        terms[f"ref_{k}"] = masked_loss(disp_ref[row], gt, valid, refine_loss)
+        terms[f"ref_{k}"] = sum(float(u) * masked_loss(disp_ref[t, row], gt, valid, refine_loss)
+                                for t, u in enumerate(update_weights))
         total = total + weights[k] * terms[f"ref_{k}"]
     return total, terms

@@ -27,7 +27,8 @@ from stereodiff_jax import schedule as sched_lib
 from stereodiff_jax.config_utils import model_config
 from stereodiff_jax.losses import stereodiffuer_loss, training_valid_mask
 from stereodiff_jax.models.cost_volume import avg_pool
-from stereodiff_jax.models.regression import resize_map
+from stereodiff_jax.models.refiners import update_weights
+from stereodiff_jax.models.regression import denormalize_disparity, resize_map
 from stereodiff_jax.models.stereodiffuer import (
     ModelConfig,
     StereoDiffuer,
@@ -82,7 +83,9 @@ class StepSettings:
         n_scales = int(config.model.get("scales", 3))
         drop = 3 - n_scales
         scales = tuple(k - drop for k in scales if k >= drop)
-        if not scales:
+        if str(config.model.get("refinement", "diffusion")) == "none":
+            scales = ()  # the initial maps are the output: no refined loss terms
+        elif not scales:
             raise ValueError(f"diffusion.train_refine_scales {tuple(config.diffusion.train_refine_scales)} "
                              f"names none of the {n_scales} scales that exist (model.scales)")
         weights = tuple(float(w) for w in t.loss_weights)[drop:]
@@ -263,6 +266,9 @@ def compute_loss(params, batch_stats, batch, key, settings: StepSettings, train:
     kb = len(ks) * B
     r = cfg.refine_stride
     hr, wr = H // r, W // r
+    if cfg.refinement != "diffusion":
+        cond = out.condition[jnp.asarray(ks)].reshape(kb, hr, wr, -1) if ks else None
+        return _refiner_loss(model, variables, out, cond, gt, valid, settings, new_stats)
 
     dini = out.disp_init[jnp.asarray(ks)]  # [K', B, H, W]
     gt_t = diffusion_target(cfg, jnp.clip(jnp.where(valid, gt, 0.0), 0.0, cfg.max_disp)[None],
@@ -306,6 +312,38 @@ def compute_loss(params, batch_stats, batch, key, settings: StepSettings, train:
         row = ks.index(finest)
         metrics["epe_ref_teacher_forced"] = (
             jnp.sum(jnp.where(valid, jnp.abs(d_ref[row] - gt), 0)) / nvalid)
+    metrics["valid_fraction"] = jnp.mean(valid.astype(jnp.float32))
+    return loss, (metrics, new_stats)
+
+
+def _refiner_loss(model, variables, out, cond, gt, valid, settings, new_stats):
+    """The loss of the non-diffusion refinement operators (issue 8): the same initial terms;
+    refined terms on the operator's output ("cnn": its one update; "convgru": every update,
+    weighted gamma^(T - t) as RAFT trains its updates, since each update is an output that
+    later ones build on; "none": no refined terms)."""
+    cfg = settings.model
+    B, H, W = gt.shape
+    ks = settings.refine_scales
+    if cfg.refinement == "none":
+        d_ref, weights = jnp.zeros((1, 0, B, H, W), jnp.float32), (1.0,)
+    else:
+        maps = model.apply(variables, cond, method=StereoDiffuer.refine)  # [T, K' B, h, w]
+        T = maps.shape[0]
+        d_ref = denormalize_disparity(resize_map(maps.reshape((T * len(ks) * B,) + maps.shape[2:]),
+                                                 H, W), cfg.max_disp)
+        d_ref = d_ref.reshape(T, len(ks), B, H, W)
+        weights = update_weights(T) if cfg.refinement == "convgru" else (1.0,)
+    loss, terms = stereodiffuer_loss(out.disp_init, d_ref, gt, valid, refine_scales=ks,
+                                     weights=settings.loss_weights, init_loss=settings.init_loss,
+                                     refine_loss=settings.refine_loss, update_weights=weights)
+    finest = out.disp_init.shape[0] - 1
+    nvalid = jnp.maximum(jnp.sum(valid), 1)
+    metrics = dict(terms)
+    metrics["loss"] = loss
+    metrics["epe_init"] = jnp.sum(jnp.where(valid, jnp.abs(out.disp_init[finest] - gt), 0)) / nvalid
+    if finest in ks:
+        metrics["epe_ref"] = jnp.sum(jnp.where(valid, jnp.abs(d_ref[-1, ks.index(finest)] - gt),
+                                               0)) / nvalid
     metrics["valid_fraction"] = jnp.mean(valid.astype(jnp.float32))
     return loss, (metrics, new_stats)
 

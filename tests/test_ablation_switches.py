@@ -108,6 +108,7 @@ def _abstract_step(c):
 
 
 @pytest.mark.parametrize("field,value", [("attention", a) for a in am.ATTENTIONS]
+                         + [("refinement", r) for r in ("none", "cnn", "convgru")]
                          + [("scales", 1), ("scales", 2), ("condition", "dini_only"),
                             ("use_ssb", False), ("use_csb", False)])
 def test_every_switch_traces_a_training_step(field, value):
@@ -119,6 +120,8 @@ def test_every_switch_traces_a_training_step(field, value):
     assert {f"gamma{k}" for k in range(K)} <= names and f"gamma{K}" not in names
     assert ("attention" in names) == (c.model.attention not in ("sap", "none")
                                       and c.model.condition == "dini_and_cprime")
+    refine = {k for k in metrics if k.startswith("ref_")}
+    assert (refine == set()) == (c.model.refinement == "none")
     assert {k for k in metrics if k.startswith("init_")} == {f"init_{k}" for k in range(K)}
 
 
@@ -147,8 +150,9 @@ def test_no_existing_refined_scale_is_an_error():
         step_lib.StepSettings.from_config(c)
 
 
-@pytest.mark.parametrize("overrides", [{"attention": "se", "scales": 1},
-                                       {"attention": "nonlocal", "scales": 2}])
+@pytest.mark.parametrize("overrides", [{"attention": "se", "scales": 1, "refinement": "cnn"},
+                                       {"attention": "nonlocal", "scales": 2,
+                                        "refinement": "convgru"}])
 def test_switches_take_a_real_training_step(overrides):
     c = load_config("configs/smoke.py")
     for k, v in overrides.items():

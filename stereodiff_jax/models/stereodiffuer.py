@@ -25,6 +25,7 @@ from stereodiff_jax.models.attention import ConfidenceCrossAttention
 from stereodiff_jax.models.attention_modules import ATTENTIONS, make_attention
 from stereodiff_jax.models.cost_volume import avg_pool, combined_volume
 from stereodiff_jax.models.features import FeatureExtractor
+from stereodiff_jax.models.refiners import REFINEMENTS, CNNRefiner, ConvGRURefiner
 from stereodiff_jax.models.layers import REMAT_POLICIES
 from stereodiff_jax.models.regression import (
     denormalize_disparity,
@@ -79,6 +80,10 @@ class ModelConfig:
     # "dini_and_cprime" (the paper: C' and norm(D_ini)) or "dini_only" (no SAP, no
     # cross-attention: the U-Net sees norm(D_ini), and the image with cond_image).
     condition: str = "dini_and_cprime"
+    # The refinement operator (issue 8, Table "refinement strategies"): "diffusion" (the
+    # paper), "none" (the initial map is the output), "cnn" (one feed-forward residual
+    # update) or "convgru" (four ConvGRU updates); models/refiners.py.
+    refinement: str = "diffusion"
     norm: str = "batch"
     unet_base: int = 32
     unet_mults: tuple = (1, 2, 4, 8)
@@ -123,6 +128,8 @@ class ModelConfig:
             raise ValueError(f"residual_scale must be positive (px), got {self.residual_scale}")
         if self.attention not in ATTENTIONS:
             raise ValueError(f"attention must be one of {ATTENTIONS}, got {self.attention!r}")
+        if self.refinement not in REFINEMENTS:
+            raise ValueError(f"refinement must be one of {REFINEMENTS}, got {self.refinement!r}")
         if self.scales not in (1, 2, 3):
             raise ValueError(f"scales must be 1, 2 or 3, got {self.scales}")
         if self.remat_policy not in REMAT_POLICIES:
@@ -187,8 +194,14 @@ class StereoDiffuer(nn.Module):
         # with training (hundreds to thousands when SSB's output was multiplied by N) and then
         # drowns y after the U-Net's stem. A per-pixel LayerNorm keeps every channel O(1).
         self.cond_layer_norm = nn.LayerNorm(name="cond_norm") if c.cond_norm == "layer" else None
-        self.unet = ConditionalUNet(c.unet_base, c.unet_mults, c.unet_res_blocks, c.unet_groups,
-                                    c.time_dim, c.time_hidden, c.remat, dt, c.remat_policy)
+        if c.refinement == "diffusion":
+            self.unet = ConditionalUNet(c.unet_base, c.unet_mults, c.unet_res_blocks,
+                                        c.unet_groups, c.time_dim, c.time_hidden, c.remat, dt,
+                                        c.remat_policy)
+        elif c.refinement == "cnn":
+            self.refiner = CNNRefiner(c.unet_base, dt)
+        elif c.refinement == "convgru":
+            self.refiner = ConvGRURefiner(c.unet_base, dtype=dt)
 
     def __call__(self, left, right, train: bool = False) -> StereoOutputs:
         """left, right [B, H, W, 3] in [-1, 1] -> StereoOutputs."""
@@ -222,7 +235,7 @@ class StereoDiffuer(nn.Module):
 
         hr, wr = H // c.refine_stride, W // c.refine_stride
         parts, s = [], None
-        if c.condition == "dini_and_cprime":
+        if c.condition == "dini_and_cprime" and c.refinement != "none":
             feat = l4[:B] if c.sap_input == "l4" else gl
             if c.attention == "sap":
                 s = self.sap(feat)  # [B, H/4, W/4, C]
@@ -262,9 +275,23 @@ class StereoDiffuer(nn.Module):
         """Runs both methods once, so `init` creates every variable."""
         out = self(left, right, train)
         cond = out.condition[-1]
+        if self.cfg.refinement != "diffusion":
+            return out, self.refine(cond)
         y = jnp.zeros(cond.shape[:-1], cond.dtype)
         j = jnp.zeros((cond.shape[0],), jnp.int32)
         return out, self.denoise(y, j, cond)
+
+    def refine(self, cond):
+        """The non-diffusion operators: cond [N, h, w, Cc + 1] -> [T, N, h, w], the map in
+        norm(D) space after each of the operator's T updates ("none": T = 1, norm(D_ini))."""
+        if self.cfg.refinement == "none":
+            return cond[None, ..., -1]
+        if self.cfg.refinement == "cnn":
+            return self.refiner(cond)[None]
+        if self.cfg.refinement == "convgru":
+            return self.refiner(cond)
+        raise ValueError("refine() is for refinement 'none', 'cnn' or 'convgru'; the diffusion "
+                         "refines through denoise() and the sampler")
 
     def denoise(self, y, j, cond):
         """y0_hat = f_theta(y^[j], j, x): y [N, h, w], j [N] int32, cond [N, h, w, Cc + 1].
@@ -358,7 +385,7 @@ COMPONENTS = {
     "backbone": ("features",),
     "regularization": tuple(f"gamma{k}" for k in range(NUM_SCALES)),
     "sap_attention": ("sap", "attention", "cross_attention", "cond_norm"),
-    "unet": ("unet",),
+    "unet": ("unet", "refiner"),  # the refinement operator: the U-Net, or a CNN / ConvGRU
 }
 
 
