@@ -303,17 +303,24 @@ def compute_loss(params, batch_stats, batch, key, settings: StepSettings, train:
     loss, terms = stereodiffuer_loss(out.disp_init, d_ref, gt, valid, refine_scales=ks,
                                      weights=settings.loss_weights, init_loss=settings.init_loss,
                                      refine_loss=settings.refine_loss)
-    finest = out.disp_init.shape[0] - 1
+    return loss, (_metrics(loss, terms, out.disp_init, d_ref, gt, valid, ks,
+                           "epe_ref_teacher_forced"), new_stats)
+
+
+def _metrics(loss, terms, disp_init, d_ref_finest_rows, gt, valid, ks, ref_name):
+    """The logged metrics: the loss terms, the loss, the finest initial map's EPE, the
+    refined EPE of the finest scale when it is refined (`d_ref_finest_rows` [K', B, H, W]),
+    and the valid fraction."""
+    finest = disp_init.shape[0] - 1
     nvalid = jnp.maximum(jnp.sum(valid), 1)
+    epe = lambda d: jnp.sum(jnp.where(valid, jnp.abs(d - gt), 0)) / nvalid  # noqa: E731
     metrics = dict(terms)
     metrics["loss"] = loss
-    metrics["epe_init"] = jnp.sum(jnp.where(valid, jnp.abs(out.disp_init[finest] - gt), 0)) / nvalid
+    metrics["epe_init"] = epe(disp_init[finest])
     if finest in ks:
-        row = ks.index(finest)
-        metrics["epe_ref_teacher_forced"] = (
-            jnp.sum(jnp.where(valid, jnp.abs(d_ref[row] - gt), 0)) / nvalid)
+        metrics[ref_name] = epe(d_ref_finest_rows[ks.index(finest)])
     metrics["valid_fraction"] = jnp.mean(valid.astype(jnp.float32))
-    return loss, (metrics, new_stats)
+    return metrics
 
 
 def _refiner_loss(model, variables, out, cond, gt, valid, settings, new_stats):
@@ -336,16 +343,9 @@ def _refiner_loss(model, variables, out, cond, gt, valid, settings, new_stats):
     loss, terms = stereodiffuer_loss(out.disp_init, d_ref, gt, valid, refine_scales=ks,
                                      weights=settings.loss_weights, init_loss=settings.init_loss,
                                      refine_loss=settings.refine_loss, update_weights=weights)
-    finest = out.disp_init.shape[0] - 1
-    nvalid = jnp.maximum(jnp.sum(valid), 1)
-    metrics = dict(terms)
-    metrics["loss"] = loss
-    metrics["epe_init"] = jnp.sum(jnp.where(valid, jnp.abs(out.disp_init[finest] - gt), 0)) / nvalid
-    if finest in ks:
-        metrics["epe_ref"] = jnp.sum(jnp.where(valid, jnp.abs(d_ref[-1, ks.index(finest)] - gt),
-                                               0)) / nvalid
-    metrics["valid_fraction"] = jnp.mean(valid.astype(jnp.float32))
-    return loss, (metrics, new_stats)
+    # the last update is the operator's output
+    return loss, (_metrics(loss, terms, out.disp_init, d_ref[-1], gt, valid, ks, "epe_ref"),
+                  new_stats)
 
 
 def ema_update(ema, params, step, decay: float):
