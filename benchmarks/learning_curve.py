@@ -30,45 +30,7 @@ _REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if _REPO not in sys.path:
     sys.path.insert(0, _REPO)
 
-METRICS = ("epe", "bad_3px")
-REGIONS = ("all", "edge", "non_edge")
-
-
-def held_out_sources(config, pairs: int) -> dict:
-    from stereodiff_jax.data.datasets import BundledMiddlebury
-    from stereodiff_jax.data.synthetic import SyntheticStereo
-    from stereodiff_jax.data.synthetic_planes import PlanesStereo
-
-    D = float(config.model.max_disp)
-    hw = tuple(int(v) for v in config.data.synthetic_hw)
-    return {
-        "synthetic": SyntheticStereo(size=pairs, height=hw[0], width=hw[1], max_disp=D,
-                                     seed=int(config.data.synthetic_seed) + 1,
-                                     object_range=tuple(config.data.synthetic_object_range)),
-        "planes": PlanesStereo(size=max(pairs // 2, 1), height=240, width=480, max_disp=D),
-        "motorcycle": BundledMiddlebury(),
-    }
-
-
-def _summarise(report: dict) -> dict:
-    out = {}
-    for method, summ in report["methods"].items():
-        pooled = summ["pooled"]
-        out[method] = {f"{reg}_{m}": pooled[reg][m] for reg in REGIONS if reg in pooled
-                       for m in METRICS}
-    return out
-
-
-def score(variables, config, sources: dict, *, with_sgbm: bool, num_steps=None) -> dict:
-    from stereodiff_jax import evaluation
-
-    res = {}
-    for name, src in sources.items():
-        rep = evaluation.evaluate_source(variables, config, src,
-                                         name=name,
-                                         num_steps=num_steps, num_figures=0, with_sgbm=with_sgbm)
-        res[name] = _summarise(rep)
-    return res
+from stereodiff_jax.heldout import held_out_sources, score, summarise  # noqa: E402
 
 
 def plot(curve: dict, path: str) -> None:
@@ -157,7 +119,7 @@ def main(argv=None) -> dict:
         curve["sgbm"] = {}
         for name, src in sources.items():
             rep = evaluation.evaluate_source(None, config, src, name=name, num_figures=0)
-            curve["sgbm"][name] = _summarise(rep)["sgbm"]
+            curve["sgbm"][name] = summarise(rep)["sgbm"]
 
     def save():
         tmp = json_path + ".tmp"

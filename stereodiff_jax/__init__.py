@@ -10,3 +10,9 @@ Modules (imports point downwards only):
 """
 
 __version__ = "0.1.0"
+
+from stereodiff_jax import xla_flags as _xla_flags  # noqa: E402
+
+# XLA:CPU convolutions through Eigen rather than YNNPACK (1.8x faster training on CPU;
+# see xla_flags.py). Must run before JAX creates its backend.
+_xla_flags.apply_defaults()

@@ -87,3 +87,59 @@ def test_conv3d_module_same_params_for_both_impls():
     v = m_fast.init(jax.random.PRNGKey(2), X)
     assert v["params"]["kernel"].shape == (3, 3, 3, 3, 4)
     np.testing.assert_allclose(m_fast.apply(v, X), m_lax.apply(v, X), atol=1e-4)
+
+
+@pytest.mark.parametrize("train", [True, False])
+def test_batchnorm_matches_flax_values_statistics_and_gradients(train):
+    # Our BatchNorm (custom VJP, row-folded sums) against Flax's nn.BatchNorm with the same
+    # variables: output, updated running averages and every gradient.
+    import flax.linen as nn
+
+    from stereodiff_jax.models.layers import _BatchNormF32, sum_rows
+
+    x = jax.random.normal(jax.random.PRNGKey(0), (2, 3, 5, 8, 6)) * 3.0 + 1.0
+    C = x.shape[-1]
+    variables = {"params": {"scale": jnp.linspace(0.5, 2.0, C), "bias": jnp.linspace(-1, 1, C)},
+                 "batch_stats": {"mean": jnp.linspace(0, 1, C), "var": jnp.linspace(1, 2, C)}}
+    ours, ref = _BatchNormF32(not train), nn.BatchNorm(not train, momentum=0.9, epsilon=1e-5)
+    assert (jax.tree_util.tree_structure(ours.init(jax.random.PRNGKey(1), x))
+            == jax.tree_util.tree_structure(ref.init(jax.random.PRNGKey(1), x)))
+
+    def run(mod):
+        def f(p, x):
+            y, upd = mod.apply({"params": p, "batch_stats": variables["batch_stats"]}, x,
+                               mutable=["batch_stats"])
+            return jnp.sum(y * jnp.cos(x)), (y, upd["batch_stats"])
+        (_, aux), grads = jax.value_and_grad(f, argnums=(0, 1), has_aux=True)(
+            variables["params"], x)
+        return aux, grads
+
+    (y0, st0), (gp0, gx0) = run(ref)
+    (y1, st1), (gp1, gx1) = run(ours)
+    np.testing.assert_allclose(y1, y0, rtol=1e-5, atol=1e-5)
+    for k in ("mean", "var"):
+        np.testing.assert_allclose(st1[k], st0[k], rtol=1e-5, atol=1e-6)
+    for k in ("scale", "bias"):
+        np.testing.assert_allclose(gp1[k], gp0[k], rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(gx1, gx0, rtol=1e-4, atol=1e-5)
+    # The folded row sums equal plain sums, for a row count with and without a power of 2.
+    for shape in ((2, 3, 5, 8, 6), (1, 7, 3)):
+        z = jax.random.normal(jax.random.PRNGKey(2), shape)
+        np.testing.assert_allclose(sum_rows(z)[0], z.reshape(-1, shape[-1]).sum(0), rtol=1e-5,
+                                   atol=1e-5)
+
+
+def test_package_xla_cpu_flags_respect_the_user():
+    from stereodiff_jax import xla_flags
+
+    env = {}
+    assert xla_flags.apply_defaults(env) == ["--xla_cpu_experimental_ynn_fusion_type=individual_dot"]
+    assert env["XLA_FLAGS"] == "--xla_cpu_experimental_ynn_fusion_type=individual_dot"
+    env = {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    xla_flags.apply_defaults(env)
+    assert env["XLA_FLAGS"].split() == ["--xla_force_host_platform_device_count=2",
+                                        "--xla_cpu_experimental_ynn_fusion_type=individual_dot"]
+    env = {"XLA_FLAGS": "--xla_cpu_experimental_ynn_fusion_type=individual_convolution"}
+    assert xla_flags.apply_defaults(env) == [] and "individual_dot" not in env["XLA_FLAGS"]
+    env = {"STEREODIFF_XLA_DEFAULTS": "0"}
+    assert xla_flags.apply_defaults(env) == [] and "XLA_FLAGS" not in env

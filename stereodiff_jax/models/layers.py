@@ -30,6 +30,7 @@ axis (x[n] = 0), so every size doubles exactly.
 
 from __future__ import annotations
 
+import functools
 from typing import Any, Callable
 
 import flax.linen as nn
@@ -286,14 +287,101 @@ class Conv3D(nn.Module):
 NORMS = ("batch", "group")
 
 
-class _BatchNormF32(nn.BatchNorm):
-    """BatchNorm (PyTorch momentum 0.1) computed in float32, returned in x's dtype."""
+def _row_fold(n: int) -> int:
+    """The k that `sum_rows` folds into the columns: the largest power of two <= 64
+    dividing n."""
+    k = 1
+    while k < 64 and n % (2 * k) == 0:
+        k *= 2
+    return k
 
+
+def sum_rows(*xs: jax.Array) -> tuple:
+    """Per-channel sums over every axis but the last, of arrays [B, ..., C] of one shape.
+
+    Computed as a sum over the rows of a [B, R / k, k C] view and a fold of the k column
+    blocks: XLA:CPU otherwise rewrites a reduction of millions of rows into reduce-window
+    passes that ran at ~1 GB/s (40 ms per BatchNorm statistic of the finest volume, 1.9 s
+    of a full-config training step). The batch axis stays its own axis, so a batch sharded
+    over devices is reduced without resharding.
+    """
+    B, C = xs[0].shape[0], xs[0].shape[-1]
+    R = int(np.prod(xs[0].shape[1:-1]))
+    k = _row_fold(R)
+    return tuple(jnp.sum(x.reshape(B, R // k, k * C), axis=(0, 1)).reshape(k, C).sum(0)
+                 for x in xs)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3,))
+def batch_norm_train(x, scale, bias, epsilon):
+    """Batch-statistics BatchNorm of float32 x [B, ..., C] -> (y, mean, var).
+
+    mean and var are the biased batch statistics (E[x^2] - E[x]^2, clipped at 0, as Flax's
+    default); y = (x - mean) / sqrt(var + eps) * scale + bias. Hand-written VJP:
+      d bias = sum g;  d scale = sum g x_hat;  dx = scale r / M (M g - d bias - x_hat d scale)
+    (one pass for the two sums, one for dx), where autodiff of the statistics costs several
+    passes over x. mean and var feed only the running averages, which are not differentiated:
+    their cotangents are ignored.
+    """
+    return _bn_forward(x, scale, bias, epsilon)[0]
+
+
+def _bn_forward(x, scale, bias, epsilon):
+    n = x.size // x.shape[-1]
+    s1, s2 = sum_rows(x, x * x)
+    mean = s1 / n
+    var = jnp.maximum(s2 / n - mean * mean, 0.0)
+    r = lax.rsqrt(var + epsilon)
+    y = (x - mean) * (r * scale) + bias
+    return (y, mean, var), (x, mean, r, scale)
+
+
+def _bn_fwd(x, scale, bias, epsilon):
+    out, res = _bn_forward(x, scale, bias, epsilon)
+    return out, res
+
+
+def _bn_bwd(epsilon, res, cts):
+    x, mean, r, scale = res
+    g = cts[0]
+    n = x.size // x.shape[-1]
+    xhat = (x - mean) * r
+    dbias, dscale = sum_rows(g, g * xhat)
+    dx = (scale * r / n) * (n * g - dbias - xhat * dscale)
+    return dx, dscale, dbias
+
+
+batch_norm_train.defvjp(_bn_fwd, _bn_bwd)
+
+
+class _BatchNormF32(nn.Module):
+    """BatchNorm (PyTorch momentum 0.1) computed in float32, returned in x's dtype.
+
+    The variables of Flax's nn.BatchNorm (params scale / bias, batch_stats mean / var), so
+    checkpoints are interchangeable; training uses `batch_norm_train`.
+    """
+
+    use_running_average: bool
     momentum: float = 0.9
     epsilon: float = 1e-5
 
+    @nn.compact
     def __call__(self, x):
-        return super().__call__(x.astype(jnp.float32)).astype(x.dtype)
+        C = x.shape[-1]
+        scale = self.param("scale", nn.initializers.ones, (C,), jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros, (C,), jnp.float32)
+        ra_mean = self.variable("batch_stats", "mean", lambda: jnp.zeros((C,), jnp.float32))
+        ra_var = self.variable("batch_stats", "var", lambda: jnp.ones((C,), jnp.float32))
+        xf = x.astype(jnp.float32)
+        if self.use_running_average:
+            y = (xf - ra_mean.value) * (lax.rsqrt(ra_var.value + self.epsilon) * scale) + bias
+        else:
+            y, mean, var = batch_norm_train(xf, scale, bias, self.epsilon)
+            if not self.is_initializing():
+                m = self.momentum
+                ra_mean.value = m * ra_mean.value + (1 - m) * mean
+                ra_var.value = m * ra_var.value + (1 - m) * var
+        return y.astype(x.dtype)
 
 
 class _GroupNormF32(nn.GroupNorm):

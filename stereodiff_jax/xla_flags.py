@@ -1,0 +1,37 @@
+"""XLA:CPU settings the package applies when it is imported (before JAX creates a backend).
+
+On XLA:CPU (jaxlib 0.10.2) convolutions go to YNNPACK by default. On this project's CPU
+(benchmarks/compare_pytorch.py and shared/reference/cpu-performance.md), for the depth-stacked
+3-D conv of the finest volume (1 x 48 x 64 x 128 x 32, 21.7 GFLOP): YNNPACK's forward takes
+139-150 ms on both cores, but its input gradient 248 ms on one core and its kernel gradient
+830-890 ms; XLA's Eigen convolutions take 122, 118 and 234 ms. Whole programs, same run:
+the full config's stereo-part training step 28.6 s -> 15.6 s, its forward 2.89 -> 2.32 s; the
+small config's training step 2.00 -> 1.50 s, its 4-step predict 2.45 -> 2.31 s. So the
+package keeps YNNPACK for dots only (`--xla_cpu_experimental_ynn_fusion_type=individual_dot`)
+unless the user chose otherwise: the flag is added only when XLA_FLAGS does not already set
+it, and `STEREODIFF_XLA_DEFAULTS=0` turns the whole thing off. It is an xla_cpu_* flag:
+GPU and TPU backends ignore it. Both libraries compute the same float32 convolutions (the
+layer tests compare every form with NumPy either way).
+"""
+
+from __future__ import annotations
+
+import os
+
+CPU_FLAGS = {"xla_cpu_experimental_ynn_fusion_type": "individual_dot"}
+DISABLE_ENV = "STEREODIFF_XLA_DEFAULTS"
+
+
+def apply_defaults(environ=os.environ) -> list:
+    """Adds the package's XLA:CPU flags to XLA_FLAGS unless already set; returns those added.
+
+    Effective only before the first JAX computation creates the CPU backend (XLA reads
+    XLA_FLAGS once); importing stereodiff_jax first, as train.py / evaluate.py do, does that.
+    """
+    if environ.get(DISABLE_ENV, "1") == "0":
+        return []
+    flags = environ.get("XLA_FLAGS", "")
+    added = [f"--{k}={v}" for k, v in CPU_FLAGS.items() if f"--{k}" not in flags]
+    if added:
+        environ["XLA_FLAGS"] = " ".join([flags] + added).strip()
+    return added
