@@ -105,7 +105,7 @@ def _jax_worker(args):
     def profile(out_dir):
         return _jax_profile(progs, (variables, left, right), out_dir)
 
-    _serve(info, run, check, profile)
+    _serve(info, run, check, profile, args.settle)
 
 
 def _torch_worker(args):
@@ -191,10 +191,10 @@ def _torch_worker(args):
             res[name] = {"wall_s": wall, "ops": rows[:25]}
         return res
 
-    _serve(info, run, check, profile)
+    _serve(info, run, check, profile, args.settle)
 
 
-def _serve(info, run, check, profile):
+def _serve(info, run, check, profile, settle=1.0):
     """The worker loop: one JSON request per stdin line, one JSON reply per stdout line."""
     import pickle
 
@@ -225,7 +225,7 @@ def _serve(info, run, check, profile):
             break
         else:
             reply = {"error": f"unknown op {op}"}
-        time.sleep(0.3)  # let spinning worker threads go idle before the other side runs
+        time.sleep(settle)  # let spinning worker threads go idle before another worker runs
         out.write(json.dumps(reply) + "\n")
         out.flush()
 
@@ -329,6 +329,11 @@ def _jax_profile(progs, args, out_dir):
             total += sec
         rows = sorted(({"family": k, "thunk_s": v} for k, v in fam.items()),
                       key=lambda r: -r["thunk_s"])
+        # XLA:CPU's Eigen convolutions (the package default, xla_flags.py) emit no trace
+        # events: the wall time the traced thunks do not cover is mostly theirs.
+        rows.append({"family": "not in the trace (Eigen convolutions, runtime)",
+                     "thunk_s": max(wall - total, 0.0)})
+        rows.sort(key=lambda r: -r["thunk_s"])
         res[name] = {"wall_s": wall, "thunk_s_total": total, "families": rows}
     return res
 
@@ -370,7 +375,8 @@ class _Worker:
 
 def _worker_argv(args):
     return ["--config", args.config, "--height", str(args.height), "--width", str(args.width),
-            "--batch", str(args.batch), "--impl", args.impl, "--torch_layout", args.torch_layout]
+            "--batch", str(args.batch), "--impl", args.impl, "--torch_layout", args.torch_layout,
+            "--settle", str(args.settle)]
 
 
 def _stats(xs):
@@ -394,6 +400,9 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=3, help="calls per turn (median taken)")
     ap.add_argument("--programs", default="forward,train_step")
     ap.add_argument("--check", action="store_true")
+    ap.add_argument("--settle", type=float, default=2.0,
+                    help="seconds a worker sleeps after each turn before replying, so its "
+                         "thread pools stop spinning before the next worker runs")
     ap.add_argument("--profile", default=None, metavar="DIR")
     ap.add_argument("--jax_variants", default="package",
                     help=f"comma list of JAX worker settings, each timed in every round: "
@@ -427,39 +436,49 @@ def main(argv=None):
     unknown = set(variants) - set(JAX_VARIANTS)
     if unknown:
         raise SystemExit(f"--jax_variants: unknown {sorted(unknown)}")
-    jws = {v: _Worker(sys.executable, "jax", args, JAX_VARIANTS[v]) for v in variants}
-    jw = jws[variants[0]]
+    # One JAX worker at a time: an idle second JAX process (its retained heap) slowed the
+    # running one's training step two-fold here. PyTorch's worker stays for all variants.
     tw = _Worker(args.torch_python, "torch", args)
-    report["jax"] = {v: w.info for v, w in jws.items()}
-    report["torch"] = tw.info
+    report["torch"], report["jax"] = tw.info, {}
+    programs = [p for p in args.programs.split(",") if p]
+    times = {p: {"torch": []} for p in programs}
+    jws = {}
     try:
-        if args.check:
-            import tempfile
+        for vi, v in enumerate(variants):
+            jw = _Worker(sys.executable, "jax", args, JAX_VARIANTS[v])
+            jws[v] = jw
+            report["jax"][v] = jw.info
+            if args.check and vi == 0:
+                import tempfile
 
-            with tempfile.TemporaryDirectory() as td:
-                p = os.path.join(td, "check.pkl")
-                jw.ask(op="check_dump", path=p)
-                report["check"] = tw.ask(op="check_load", path=p)
-            print(f"check (JAX weights in PyTorch, same inputs): {report['check']}", flush=True)
-            save()
-        programs = [p for p in args.programs.split(",") if p]
-        times = {p: {"torch": [], **{f"jax_{v}": [] for v in variants},
-                     **{f"ratio_{v}": [] for v in variants}} for p in programs}
-        for r in range(args.rounds):
+                with tempfile.TemporaryDirectory() as td:
+                    p = os.path.join(td, "check.pkl")
+                    jw.ask(op="check_dump", path=p)
+                    report["check"] = tw.ask(op="check_load", path=p)
+                print(f"check (JAX weights in PyTorch, same inputs): {report['check']}",
+                      flush=True)
+                save()
             for p in programs:
-                tj = {v: _stats(w.ask(op="time", program=p, repeats=args.repeats)["times"])["median"]
-                      for v, w in jws.items()}
-                tt = _stats(tw.ask(op="time", program=p, repeats=args.repeats)["times"])["median"]
-                times[p]["torch"].append(tt)
-                line = []
-                for v in variants:
-                    times[p][f"jax_{v}"].append(tj[v])
-                    times[p][f"ratio_{v}"].append(tt / tj[v])
-                    line.append(f"JAX[{v}] {tj[v]:7.3f} s (PyTorch/JAX {tt / tj[v]:4.2f})")
-                print(f"round {r + 1}/{args.rounds} {p:10s}: PyTorch {tt:7.3f} s  "
-                      + "  ".join(line), flush=True)
-            report["results"] = {p: {k: _stats(v) for k, v in d.items()} for p, d in times.items()}
-            save()
+                times[p][f"jax_{v}"], times[p][f"ratio_{v}"] = [], []
+            for r in range(args.rounds):
+                for p in programs:
+                    tj = _stats(jw.ask(op="time", program=p, repeats=args.repeats)["times"])["median"]
+                    tt = _stats(tw.ask(op="time", program=p, repeats=args.repeats)["times"])["median"]
+                    times[p]["torch"].append(tt)
+                    times[p][f"jax_{v}"].append(tj)
+                    times[p][f"ratio_{v}"].append(tt / tj)
+                    print(f"[{v}] round {r + 1}/{args.rounds} {p:10s}: JAX {tj:7.3f} s  PyTorch "
+                          f"{tt:7.3f} s  PyTorch/JAX {tt / tj:4.2f}", flush=True)
+                report["results"] = {p: {k: _stats(x) for k, x in d.items()}
+                                     for p, d in times.items()}
+                save()
+            if args.profile and vi == 0:
+                os.makedirs(args.profile, exist_ok=True)
+                report["profile"] = {"jax": jw.ask(op="profile", dir=os.path.abspath(args.profile)),
+                                     "torch": tw.ask(op="profile", dir=os.path.abspath(args.profile))}
+                save()
+            if vi < len(variants) - 1:
+                jw.close()
         for p, d in report["results"].items():
             g = report["jax"][variants[0]].get(f"{p}_gflops", float("nan"))
             report["results"][p]["gflops"] = g
@@ -471,9 +490,6 @@ def main(argv=None):
                              f"{rr['median']:.2f} (min {rr['min']:.2f}, max {rr['max']:.2f})")
             print(f"{p}: " + "; ".join(parts))
         if args.profile:
-            os.makedirs(args.profile, exist_ok=True)
-            report["profile"] = {"jax": jw.ask(op="profile", dir=os.path.abspath(args.profile)),
-                                 "torch": tw.ask(op="profile", dir=os.path.abspath(args.profile))}
             for fw, prof in report["profile"].items():
                 for p, d in prof.items():
                     print(f"\n{fw} {p}: wall {d['wall_s']:.3f} s")
@@ -484,7 +500,8 @@ def main(argv=None):
         save()
     finally:
         for w in jws.values():
-            w.close()
+            if w.proc.poll() is None:
+                w.close()
         tw.close()
     return report
 
