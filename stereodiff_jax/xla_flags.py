@@ -17,6 +17,7 @@ layer tests compare every form with NumPy either way).
 from __future__ import annotations
 
 import os
+import warnings
 
 CPU_FLAGS = {"xla_cpu_experimental_ynn_fusion_type": "individual_dot"}
 DISABLE_ENV = "STEREODIFF_XLA_DEFAULTS"
@@ -34,4 +35,22 @@ def apply_defaults(environ=os.environ) -> list:
     added = [f"--{k}={v}" for k, v in CPU_FLAGS.items() if f"--{k}" not in flags]
     if added:
         environ["XLA_FLAGS"] = " ".join([flags] + added).strip()
+        if environ is os.environ and _backend_exists():
+            warnings.warn("stereodiff_jax was imported after JAX created its backend, so its "
+                          f"XLA:CPU flags ({' '.join(added)}) do not apply in this process; "
+                          "import stereodiff_jax before the first JAX computation "
+                          "(see stereodiff_jax/xla_flags.py)", stacklevel=3)
     return added
+
+
+def _backend_exists() -> bool:
+    import sys
+
+    if "jax" not in sys.modules:
+        return False
+    try:
+        from jax._src import xla_bridge
+
+        return bool(xla_bridge.backends_are_initialized())
+    except Exception:  # a private API: never fail an import over a warning
+        return False

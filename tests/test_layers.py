@@ -143,3 +143,28 @@ def test_package_xla_cpu_flags_respect_the_user():
     assert xla_flags.apply_defaults(env) == [] and "individual_dot" not in env["XLA_FLAGS"]
     env = {"STEREODIFF_XLA_DEFAULTS": "0"}
     assert xla_flags.apply_defaults(env) == [] and "XLA_FLAGS" not in env
+
+
+def test_groupnorm_matches_flax_values_and_gradients():
+    import flax.linen as nn
+
+    from stereodiff_jax.models.layers import _GroupNormF32
+
+    x = jax.random.normal(jax.random.PRNGKey(0), (2, 3, 5, 7, 8)) * 2.0 + 0.5
+    C = x.shape[-1]
+    p = {"scale": jnp.linspace(0.5, 2.0, C), "bias": jnp.linspace(-1, 1, C)}
+    ours = _GroupNormF32(4)
+    ref = nn.GroupNorm(4, epsilon=1e-5, use_fast_variance=False)
+    assert (jax.tree_util.tree_structure(ours.init(jax.random.PRNGKey(1), x))
+            == jax.tree_util.tree_structure(ref.init(jax.random.PRNGKey(1), x)))
+
+    def run(mod):
+        f = lambda p, x: jnp.sum(mod.apply({"params": p}, x) * jnp.cos(x))
+        return mod.apply({"params": p}, x), jax.grad(f, argnums=(0, 1))(p, x)
+
+    y0, (gp0, gx0) = run(ref)
+    y1, (gp1, gx1) = run(ours)
+    np.testing.assert_allclose(y1, y0, rtol=1e-5, atol=1e-5)
+    for k in ("scale", "bias"):
+        np.testing.assert_allclose(gp1[k], gp0[k], rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(gx1, gx0, rtol=1e-4, atol=1e-5)

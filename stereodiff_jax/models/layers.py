@@ -384,15 +384,87 @@ class _BatchNormF32(nn.Module):
         return y.astype(x.dtype)
 
 
-class _GroupNormF32(nn.GroupNorm):
-    """GroupNorm computed in float32, returned in x's dtype. Two-pass variance:
-    E[x^2] - E[x]^2 loses the digits a 1-vs-2-device check needs."""
+def sum_rows_per_example(*xs: jax.Array) -> tuple:
+    """Per-example, per-channel sums over the middle axes of arrays [B, ..., C]: [B, C].
+    The same row folding as `sum_rows`."""
+    B, C = xs[0].shape[0], xs[0].shape[-1]
+    R = int(np.prod(xs[0].shape[1:-1]))
+    k = _row_fold(R)
+    return tuple(jnp.sum(x.reshape(B, R // k, k * C), axis=1).reshape(B, k, C).sum(1)
+                 for x in xs)
 
+
+def _per_group(s, groups):
+    """[B, C] -> [B, C]: each channel's entry replaced by the sum over its group."""
+    B, C = s.shape
+    g = s.reshape(B, groups, C // groups).sum(-1, keepdims=True)
+    return jnp.broadcast_to(g, (B, groups, C // groups)).reshape(B, C)
+
+
+def _bcast(v, x):
+    """[B, C] -> broadcastable against x [B, ..., C]."""
+    return v.reshape((v.shape[0],) + (1,) * (x.ndim - 2) + (v.shape[1],))
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4))
+def group_norm(x, scale, bias, groups, epsilon):
+    """GroupNorm of float32 x [B, ..., C] over (all middle axes, the channels of a group),
+    two-pass variance: y = (x - mean) / sqrt(var + eps) * scale + bias.
+
+    Hand-written VJP, with per-(example, channel) sums sg = sum g and sgx = sum g x_hat (one
+    pass) and their group sums A, B' weighted by scale:
+      d bias = sum_b sg;  d scale = sum_b sgx;  dx = r (g scale - (A + x_hat B') / n)
+    where n counts the elements of a group.
+    """
+    return _gn_forward(x, scale, bias, groups, epsilon)[0]
+
+
+def _gn_forward(x, scale, bias, groups, epsilon):
+    n = x.size // x.shape[0] // groups
+    (s1,) = sum_rows_per_example(x)
+    mean = _bcast(_per_group(s1, groups) / n, x)
+    d = x - mean
+    (s2,) = sum_rows_per_example(d * d)
+    r = _bcast(lax.rsqrt(_per_group(s2, groups) / n + epsilon), x)
+    y = d * r * scale + bias
+    return y, (x, mean, r, scale)
+
+
+def _gn_fwd(x, scale, bias, groups, epsilon):
+    return _gn_forward(x, scale, bias, groups, epsilon)
+
+
+def _gn_bwd(groups, epsilon, res, g):
+    x, mean, r, scale = res
+    n = x.size // x.shape[0] // groups
+    xhat = (x - mean) * r
+    sg, sgx = sum_rows_per_example(g, g * xhat)
+    a = _bcast(_per_group(sg * scale, groups), x)
+    b = _bcast(_per_group(sgx * scale, groups), x)
+    dx = r * (g * scale - (a + xhat * b) / n)
+    return dx, sgx.sum(0), sg.sum(0)
+
+
+group_norm.defvjp(_gn_fwd, _gn_bwd)
+
+
+class _GroupNormF32(nn.Module):
+    """GroupNorm computed in float32 (two-pass variance: E[x^2] - E[x]^2 loses the digits a
+    1-vs-2-device check needs), returned in x's dtype. The variables of Flax's nn.GroupNorm
+    (params scale / bias); computed by `group_norm`."""
+
+    num_groups: int
     epsilon: float = 1e-5
-    use_fast_variance: bool = False
 
+    @nn.compact
     def __call__(self, x):
-        return super().__call__(x.astype(jnp.float32)).astype(x.dtype)
+        C = x.shape[-1]
+        if C % self.num_groups:
+            raise ValueError(f"{C} channels do not split into {self.num_groups} groups")
+        scale = self.param("scale", nn.initializers.ones, (C,), jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros, (C,), jnp.float32)
+        y = group_norm(x.astype(jnp.float32), scale, bias, self.num_groups, self.epsilon)
+        return y.astype(x.dtype)
 
 
 def group_count(channels: int) -> int:
