@@ -78,27 +78,16 @@ def main(argv=None) -> dict:
                     help="config override, e.g. --set train.num_steps=2000 (Python literal)")
     args = ap.parse_args(argv)
 
-    import ast
-
     import jax
     from absl import logging
 
     logging.set_verbosity(logging.WARNING)
-    from stereodiff_jax.config_utils import load_config
+    from stereodiff_jax.config_utils import apply_overrides, load_config, parse_overrides
     from stereodiff_jax.train_step import inference_variables
     from stereodiff_jax.train_loop import train
 
     config = load_config(args.config)
-    for item in args.set:
-        field, _, value = item.partition("=")
-        node = config
-        *parents, leaf = field.split(".")
-        for p in parents:
-            node = node[p]
-        try:
-            node[leaf] = ast.literal_eval(value)
-        except (ValueError, SyntaxError):
-            node[leaf] = value
+    apply_overrides(config, parse_overrides(args.set))
     os.makedirs(os.path.dirname(os.path.abspath(args.out)) or ".", exist_ok=True)
     json_path = args.out + ".json"
     sources = held_out_sources(config, args.eval_pairs)

@@ -29,7 +29,6 @@ in the paper (1.74 / 0.90).
 from __future__ import annotations
 
 import argparse
-import ast
 import dataclasses
 import hashlib
 import json
@@ -149,17 +148,6 @@ def row_id(overrides: tuple, seed: int, train_steps: int) -> str:
     return f"{tag}__seed{seed}__steps{train_steps}__{hashlib.sha1(text.encode()).hexdigest()[:8]}"
 
 
-def apply_overrides(config, overrides) -> None:
-    for field, value in overrides:
-        node = config
-        *parents, leaf = field.split(".")
-        for p in parents:
-            node = node[p]
-        if leaf not in node:
-            raise KeyError(f"override {field}: the recipe has no such field")
-        node[leaf] = value
-
-
 def scale_budget(config, steps: int) -> None:
     """Sets train.num_steps; a warm-up is scaled with the budget (same fraction), so a
     shorter `--train_steps` keeps the recipe's schedule shape."""
@@ -180,7 +168,7 @@ def run_row(recipe: str, overrides: tuple, seed: int, train_steps: Optional[int]
             sources: dict, eval_steps: Sequence[int], set_: Sequence[tuple] = ()) -> dict:
     """Trains one row (or resumes it) and scores it at each reverse-step count in
     `eval_steps`; the result is cached in OUT/rows/<row_id>/result.json."""
-    from stereodiff_jax.config_utils import load_config
+    from stereodiff_jax.config_utils import apply_overrides, load_config
     from stereodiff_jax.heldout import score
     from stereodiff_jax.train_loop import train
     from stereodiff_jax.train_step import inference_variables
@@ -315,18 +303,6 @@ def table_plot(t: dict, path: str) -> None:
     plt.close(fig)
 
 
-def _parse_set(items) -> tuple:
-    out = []
-    for item in items:
-        field, _, value = item.partition("=")
-        try:
-            v = ast.literal_eval(value)
-        except (ValueError, SyntaxError):
-            v = value
-        out.append((field, v))
-    return tuple(out)
-
-
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -350,11 +326,11 @@ def main(argv=None) -> dict:
     from absl import logging
 
     logging.set_verbosity(logging.WARNING)
-    from stereodiff_jax.config_utils import load_config
+    from stereodiff_jax.config_utils import apply_overrides, load_config, parse_overrides
     from stereodiff_jax.heldout import held_out_sources, score
 
     seeds = [int(s) for s in args.seeds.split(",") if s != ""]
-    set_ = _parse_set(args.set)
+    set_ = parse_overrides(args.set)
     base = load_config(args.recipe)
     apply_overrides(base, set_)
     steps = int(args.train_steps if args.train_steps is not None else base.train.num_steps)

@@ -69,3 +69,33 @@ def model_config(config: ml_collections.ConfigDict) -> ModelConfig:
 
 def config_to_json(config: ml_collections.ConfigDict) -> str:
     return json.dumps(config.to_dict(), sort_keys=True, default=list)
+
+
+def parse_overrides(items) -> tuple:
+    """["a.b=VALUE", ...] -> (("a.b", value), ...); VALUE is a Python literal when it parses
+    as one (3, 1e-3, (64, 128), False), else the string itself."""
+    import ast
+
+    out = []
+    for item in items:
+        field, sep, value = item.partition("=")
+        if not sep or not field:
+            raise ValueError(f"override {item!r} is not FIELD=VALUE")
+        try:
+            v = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            v = value
+        out.append((field, v))
+    return tuple(out)
+
+
+def apply_overrides(config: ml_collections.ConfigDict, overrides) -> None:
+    """Sets each ("a.b.c", value) of `overrides` on the config; an unknown field is an error."""
+    for field, value in overrides:
+        node = config
+        *parents, leaf = field.split(".")
+        for p in parents:
+            node = node[p]
+        if leaf not in node:
+            raise KeyError(f"override {field}: the config has no such field")
+        node[leaf] = value

@@ -96,3 +96,20 @@ def test_runner_tiny_budget_writes_tables_and_skips_finished_rows(tmp_path, caps
     log = capsys.readouterr().out
     assert log.count("done, skipped") == 2
     assert again["refinement"]["rows"] == t["rows"]
+
+
+def test_overrides_parse_literals_and_refuse_unknown_fields():
+    from stereodiff_jax.config_utils import apply_overrides, load_config, parse_overrides
+
+    ov = parse_overrides(["model.scales=2", "data.synthetic_hw=(64,128)", "model.attention=se",
+                          "train.learning_rate=1e-3", "model.use_ssb=False"])
+    assert ov == (("model.scales", 2), ("data.synthetic_hw", (64, 128)),
+                  ("model.attention", "se"), ("train.learning_rate", 1e-3),
+                  ("model.use_ssb", False))
+    config = load_config(os.path.join(REPO, "configs", "smoke.py"))
+    apply_overrides(config, ov)
+    assert config.model.scales == 2 and tuple(config.data.synthetic_hw) == (64, 128)
+    with pytest.raises(KeyError, match="model.scale: the config has no such field"):
+        apply_overrides(config, parse_overrides(["model.scale=2"]))
+    with pytest.raises(ValueError, match="not FIELD=VALUE"):
+        parse_overrides(["model.scales"])
