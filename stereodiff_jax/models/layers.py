@@ -375,8 +375,13 @@ class _BatchNormF32(nn.Module):
         xf = x.astype(jnp.float32)
         if self.use_running_average:
             y = (xf - ra_mean.value) * (lax.rsqrt(ra_var.value + self.epsilon) * scale) + bias
-        else:
+        elif _static_shape(x):
             y, mean, var = batch_norm_train(xf, scale, bias, self.epsilon)
+        else:  # symbolic sizes (jax.export): the plain equations
+            axes = tuple(range(x.ndim - 1))
+            mean = jnp.mean(xf, axis=axes)
+            var = jnp.maximum(jnp.mean(jnp.square(xf), axis=axes) - mean * mean, 0.0)
+            y = (xf - mean) * (lax.rsqrt(var + self.epsilon) * scale) + bias
             if not self.is_initializing():
                 m = self.momentum
                 ra_mean.value = m * ra_mean.value + (1 - m) * mean
@@ -387,7 +392,7 @@ class _BatchNormF32(nn.Module):
 def sum_rows_per_example(*xs: jax.Array) -> tuple:
     """Per-example, per-channel sums over the middle axes of arrays [B, ..., C]: [B, C].
     The same row folding as `sum_rows`."""
-    B, C = xs[0].shape[0], xs[0].shape[-1]
+    B, C = xs[0].shape[0], xs[0].shape[-1]  # B may be a symbolic (exported) batch size
     R = int(np.prod(xs[0].shape[1:-1]))
     k = _row_fold(R)
     return tuple(jnp.sum(x.reshape(B, R // k, k * C), axis=1).reshape(B, k, C).sum(1)
@@ -419,8 +424,13 @@ def group_norm(x, scale, bias, groups, epsilon):
     return _gn_forward(x, scale, bias, groups, epsilon)[0]
 
 
+def _group_size(x, groups) -> int:
+    """Elements per (example, group): concrete even when the batch size is symbolic."""
+    return int(np.prod(x.shape[1:-1])) * (x.shape[-1] // groups)
+
+
 def _gn_forward(x, scale, bias, groups, epsilon):
-    n = x.size // x.shape[0] // groups
+    n = _group_size(x, groups)
     (s1,) = sum_rows_per_example(x)
     mean = _bcast(_per_group(s1, groups) / n, x)
     d = x - mean
@@ -436,7 +446,7 @@ def _gn_fwd(x, scale, bias, groups, epsilon):
 
 def _gn_bwd(groups, epsilon, res, g):
     x, mean, r, scale = res
-    n = x.size // x.shape[0] // groups
+    n = _group_size(x, groups)
     xhat = (x - mean) * r
     sg, sgx = sum_rows_per_example(g, g * xhat)
     a = _bcast(_per_group(sg * scale, groups), x)
@@ -463,8 +473,22 @@ class _GroupNormF32(nn.Module):
             raise ValueError(f"{C} channels do not split into {self.num_groups} groups")
         scale = self.param("scale", nn.initializers.ones, (C,), jnp.float32)
         bias = self.param("bias", nn.initializers.zeros, (C,), jnp.float32)
-        y = group_norm(x.astype(jnp.float32), scale, bias, self.num_groups, self.epsilon)
+        xf = x.astype(jnp.float32)
+        if _static_shape(x, batch=False):
+            y = group_norm(xf, scale, bias, self.num_groups, self.epsilon)
+        else:  # symbolic H / W (jax.export of an any-size predict): the plain equations
+            G = self.num_groups
+            xr = xf.reshape(x.shape[0], -1, G, C // G)
+            mean = jnp.mean(xr, axis=(1, 3), keepdims=True)
+            var = jnp.mean(jnp.square(xr - mean), axis=(1, 3), keepdims=True)
+            y = ((xr - mean) * lax.rsqrt(var + self.epsilon)).reshape(x.shape) * scale + bias
         return y.astype(x.dtype)
+
+
+def _static_shape(x, batch: bool = True) -> bool:
+    """Whether the dimensions (all, or all but the batch) are Python ints, not jax.export
+    symbolic dimensions."""
+    return all(isinstance(d, int) for d in x.shape[(0 if batch else 1):])
 
 
 def group_count(channels: int) -> int:
