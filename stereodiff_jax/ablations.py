@@ -16,7 +16,8 @@ Writes OUT/table_<name>.json ({"rows": [{"name", "overrides", "ours": {...},
 OUT/table_<name>.md (our EPE / 3-px error beside the paper's KITTI 2015 3-px error and
 Scene Flow EPE) and OUT/table_<name>.png. "ours" is the model's output (the refined map;
 for refinement = "none", the initial map), pooled over pixels, averaged over seeds;
-"spread" is max - min over seeds. `kendall_tau` compares our ordering of the rows by
+"spread" is max - min over seeds; bad-3 is a fraction in the JSON, a percentage in the
+markdown. `kendall_tau` compares our ordering of the rows by
 held-out synthetic EPE with the paper's by Scene Flow EPE (tau-b; 1 = same order).
 
 Paper numbers: Tables "Ablation results", "attention mechanisms", "refinement strategies"
@@ -240,8 +241,9 @@ def build_table(name: str, rows: Sequence[Row], results: dict, seeds: Sequence[i
 
 
 def _f(v, pct=False):
+    """Two decimals, or a fraction as a percentage with one (pct)."""
     return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else (
-        f"{v:.1f}" if pct else f"{v:.2f}")
+        f"{100 * v:.1f}" if pct else f"{v:.2f}")
 
 
 def table_markdown(t: dict, recipe: str, train_steps: int) -> str:
@@ -259,7 +261,7 @@ def table_markdown(t: dict, recipe: str, train_steps: int) -> str:
         for d in ds:
             cells += [_f(r["ours"][d]["all_epe"]), _f(r["ours"][d]["all_bad_3px"], True)]
         cells.append(" / ".join(_f(r["spread"][d]["all_epe"]) for d in ds))
-        cells += [_f(r["paper"]["kitti2015_3px"]), _f(r["paper"]["sceneflow_epe"])]
+        cells += [f"{r['paper']['kitti2015_3px']:.2f}", _f(r["paper"]["sceneflow_epe"])]
         lines.append("| " + " | ".join(cells) + " |")
     if t.get("sgbm"):
         cells = ["OpenCV SGBM (reference)"]

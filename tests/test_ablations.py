@@ -56,20 +56,20 @@ def test_build_table_orders_and_formats():
     for i, row in enumerate(rows):
         for s in (0, 1):
             e = 3.0 - i + 0.2 * s
-            m = {"refined": {"all_epe": e, "all_bad_3px": 10 * e, "edge_epe": e + 1,
+            m = {"refined": {"all_epe": e, "all_bad_3px": e / 10, "edge_epe": e + 1,
                              "non_edge_epe": e - 0.5},
                  "initial": {"all_epe": 9.0}}
             mo = dict(m, refined=dict(m["refined"], all_epe=1.0 + i))
             results[(row.overrides, s)] = {"by_steps": {"4": {"synthetic": m, "motorcycle": mo}}}
     t = ablations.build_table("pyramid", rows, results, [0, 1], 4,
-                              {"synthetic": {"all_epe": 2.5, "all_bad_3px": 20.0}})
+                              {"synthetic": {"all_epe": 2.5, "all_bad_3px": 0.2}})
     assert [r["ours"]["synthetic"]["all_epe"] for r in t["rows"]] == pytest.approx([3.1, 2.1, 1.1])
     assert all(r["spread"]["synthetic"]["all_epe"] == pytest.approx(0.2) for r in t["rows"])
     assert t["kendall_tau"]["synthetic_epe_vs_sceneflow_epe"] == pytest.approx(1.0)
     assert t["kendall_tau"]["motorcycle_epe_vs_sceneflow_epe"] == pytest.approx(-1.0)
     md = ablations.table_markdown(t, "configs/small.py", 480)
     assert "| Large (H/4) | 3.10 | 31.0 | 1.00 | 31.0 | 0.20 / 0.00 | 2.03 | 1.30 |" in md
-    assert "OpenCV SGBM (reference) | 2.50 | 20.0" in md
+    assert "OpenCV SGBM (reference) | 2.50 | 20.0" in md  # bad-3 fractions shown in %
 
 
 def test_runner_tiny_budget_writes_tables_and_skips_finished_rows(tmp_path, capsys):
