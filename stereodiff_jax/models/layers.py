@@ -375,13 +375,14 @@ class _BatchNormF32(nn.Module):
         xf = x.astype(jnp.float32)
         if self.use_running_average:
             y = (xf - ra_mean.value) * (lax.rsqrt(ra_var.value + self.epsilon) * scale) + bias
-        elif _static_shape(x):
-            y, mean, var = batch_norm_train(xf, scale, bias, self.epsilon)
-        else:  # symbolic sizes (jax.export): the plain equations
-            axes = tuple(range(x.ndim - 1))
-            mean = jnp.mean(xf, axis=axes)
-            var = jnp.maximum(jnp.mean(jnp.square(xf), axis=axes) - mean * mean, 0.0)
-            y = (xf - mean) * (lax.rsqrt(var + self.epsilon) * scale) + bias
+        else:
+            if _static_shape(x):
+                y, mean, var = batch_norm_train(xf, scale, bias, self.epsilon)
+            else:  # symbolic sizes (jax.export): the plain equations
+                axes = tuple(range(x.ndim - 1))
+                mean = jnp.mean(xf, axis=axes)
+                var = jnp.maximum(jnp.mean(jnp.square(xf), axis=axes) - mean * mean, 0.0)
+                y = (xf - mean) * (lax.rsqrt(var + self.epsilon) * scale) + bias
             if not self.is_initializing():
                 m = self.momentum
                 ra_mean.value = m * ra_mean.value + (1 - m) * mean
