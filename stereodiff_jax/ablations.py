@@ -357,8 +357,9 @@ def main(argv=None) -> dict:
             sgbm = cached["sgbm"]
     if sgbm is None:
         sgbm = {d: v["sgbm"] for d, v in score(None, base, sources, with_sgbm=True).items()}
-        with open(sgbm_path, "w") as f:
+        with open(sgbm_path + ".tmp", "w") as f:
             json.dump({"key": key, "sgbm": sgbm}, f, indent=1)
+        os.replace(sgbm_path + ".tmp", sgbm_path)
 
     # Which runs each table needs, and at which reverse-step counts they are scored.
     needs: dict = {}

@@ -29,3 +29,20 @@ atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
 jax.config.update("jax_compilation_cache_dir", _CACHE)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+import numpy as _np  # noqa: E402
+import pytest  # noqa: E402
+
+
+@pytest.fixture
+def random_smoke_batch():
+    """A function (seed, batch, height, width) -> a random uint8 training batch with
+    disparities in [1, 40) px and every pixel valid (smoke-config sizes by default)."""
+    def make(seed=0, batch=1, height=64, width=128):
+        rng = _np.random.default_rng(seed)
+        return {"left": rng.integers(0, 255, (batch, height, width, 3), dtype=_np.uint8),
+                "right": rng.integers(0, 255, (batch, height, width, 3), dtype=_np.uint8),
+                "disp": rng.uniform(1, 40, (batch, height, width)).astype(_np.float32),
+                "valid": _np.ones((batch, height, width), bool)}
+    return make

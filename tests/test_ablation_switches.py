@@ -153,18 +153,14 @@ def test_no_existing_refined_scale_is_an_error():
 @pytest.mark.parametrize("overrides", [{"attention": "se", "scales": 1, "refinement": "cnn"},
                                        {"attention": "nonlocal", "scales": 2,
                                         "refinement": "convgru"}])
-def test_switches_take_a_real_training_step(overrides):
+def test_switches_take_a_real_training_step(overrides, random_smoke_batch):
     c = load_config("configs/smoke.py")
     for k, v in overrides.items():
         c.model[k] = v
     c.train.warmup_steps = 0
     settings = step_lib.StepSettings.from_config(c)
     state = step_lib.create_train_state(c, jax.random.PRNGKey(0))
-    rng = np.random.default_rng(0)
-    batch = {"left": rng.integers(0, 255, (1, 64, 128, 3), dtype=np.uint8),
-             "right": rng.integers(0, 255, (1, 64, 128, 3), dtype=np.uint8),
-             "disp": rng.uniform(1, 40, (1, 64, 128)).astype(np.float32),
-             "valid": np.ones((1, 64, 128), bool)}
+    batch = random_smoke_batch()
     before = np.asarray(jax.tree_util.tree_leaves(state.params["features"])[0])
     new, m = step_lib.jit_train_step(settings)(state, batch, jax.random.PRNGKey(1))
     assert bool(m["finite"]) and np.isfinite(float(m["loss"]))

@@ -82,17 +82,13 @@ def test_residual_target_round_trip_and_clip():
     np.testing.assert_allclose(disparity_from_target(cfg2, 2 * gt / 64 - 1, dini), gt, rtol=1e-6)
 
 
-def test_trainable_refinement_holds_the_stereo_part_exactly():
+def test_trainable_refinement_holds_the_stereo_part_exactly(random_smoke_batch):
     c = load_config("configs/smoke.py")
     c.train.trainable = "refinement"
     c.train.warmup_steps = 0
     settings = step_lib.StepSettings.from_config(c)
     state = step_lib.create_train_state(c, jax.random.PRNGKey(0))
-    rng = np.random.default_rng(0)
-    batch = {"left": rng.integers(0, 255, (1, 64, 128, 3), dtype=np.uint8),
-             "right": rng.integers(0, 255, (1, 64, 128, 3), dtype=np.uint8),
-             "disp": rng.uniform(1, 40, (1, 64, 128)).astype(np.float32),
-             "valid": np.ones((1, 64, 128), bool)}
+    batch = random_smoke_batch()
     before = jax.tree_util.tree_map(np.asarray, state.params)
     step = jax.jit(lambda s, b: step_lib.train_step(s, b, jax.random.PRNGKey(1),
                                                     settings=settings))

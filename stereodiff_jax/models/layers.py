@@ -300,16 +300,13 @@ def sum_rows(*xs: jax.Array) -> tuple:
     """Per-channel sums over every axis but the last, of arrays [B, ..., C] of one shape.
 
     Computed as a sum over the rows of a [B, R / k, k C] view and a fold of the k column
-    blocks: XLA:CPU otherwise rewrites a reduction of millions of rows into reduce-window
-    passes that ran at ~1 GB/s (40 ms per BatchNorm statistic of the finest volume, 1.9 s
-    of a full-config training step). The batch axis stays its own axis, so a batch sharded
-    over devices is reduced without resharding.
+    blocks (`sum_rows_per_example`), then over the batch: XLA:CPU otherwise rewrites a
+    reduction of millions of rows into reduce-window passes that ran at ~1 GB/s (40 ms per
+    BatchNorm statistic of the finest volume, 1.9 s of a full-config training step). The
+    batch axis stays its own axis, so a batch sharded over devices is reduced without
+    resharding.
     """
-    B, C = xs[0].shape[0], xs[0].shape[-1]
-    R = int(np.prod(xs[0].shape[1:-1]))
-    k = _row_fold(R)
-    return tuple(jnp.sum(x.reshape(B, R // k, k * C), axis=(0, 1)).reshape(k, C).sum(0)
-                 for x in xs)
+    return tuple(s.sum(0) for s in sum_rows_per_example(*xs))
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(3,))
@@ -391,8 +388,8 @@ class _BatchNormF32(nn.Module):
 
 
 def sum_rows_per_example(*xs: jax.Array) -> tuple:
-    """Per-example, per-channel sums over the middle axes of arrays [B, ..., C]: [B, C].
-    The same row folding as `sum_rows`."""
+    """Per-example, per-channel sums over the middle axes of arrays [B, ..., C]: [B, C],
+    as sums over the rows of a [B, R / k, k C] view and a fold of the k column blocks."""
     B, C = xs[0].shape[0], xs[0].shape[-1]  # B may be a symbolic (exported) batch size
     R = int(np.prod(xs[0].shape[1:-1]))
     k = _row_fold(R)
