@@ -42,6 +42,8 @@ def get_config() -> ml_collections.ConfigDict:
     m.cond_norm = "layer"  # ours: per-pixel LayerNorm on C' so the condition stays O(1) ("none")
     m.cond_image = False  # ours: add the left image to the condition (paper: Cat(C', D_ini) only)
     m.cond_warp = False  # ours: add left - right(x - D_ini), the initial map's photometric error
+    m.cond_dini_detail = False  # ours: add D_ini - box(D_ini) in px at m.detail_radii (issue 7)
+    m.detail_radii = (1, 2, 4)
     m.condition = "dini_and_cprime"  # or "dini_only": no SAP / C' ("diffusion without SAP")
     m.refinement = "diffusion"  # or "none" / "cnn" / "convgru" (Table "refinement strategies")
     m.norm = "batch"  # stereo-part normalisation: "batch" (GwcNet, paper) or "group" (tiny batches)
@@ -71,6 +73,7 @@ def get_config() -> ml_collections.ConfigDict:
     d.train_refine_scales = (0, 1, 2)  # scales whose D_ini is refined in training (0=coarsest)
     d.train_sampler_index_fraction = 0.0  # ours: share of examples whose j is a sampler index
     d.train_sampler_inputs = False  # ours: those examples get the sampler's own input (see train_step.py)
+    d.train_noised = "target"  # paper: y^[j] noises y0; "initial" (ours): noises norm(D_ini), see train_step.py
     d.train_sampler_chain = False  # ours: ... computed by the whole chain from the start (n - 1 calls)
     d.eval_seed = 0  # fixed PRNG seed of the start noise at evaluation
 

@@ -2,6 +2,7 @@
 re-derivation of the deterministic reverse chain, and the residual target's round trip."""
 
 import jax
+import pytest
 import jax.numpy as jnp
 import numpy as np
 
@@ -124,3 +125,60 @@ def test_warp_right_samples_linearly_and_the_condition_carries_the_photometric_e
     expect = left - warp_right(right, out.disp_init[-1])
     np.testing.assert_allclose(out.condition[-1, ..., cc:cc + 3], resize_map(expect, 64, 128),
                                atol=1e-5)
+
+
+def test_local_detail_matches_numpy_and_the_condition_carries_it_in_pixels():
+    from stereodiff_jax.models.stereodiffuer import local_detail
+
+    d = np.random.default_rng(0).normal(size=(2, 9, 11)).astype(np.float32) * 5
+    got = np.asarray(local_detail(jnp.asarray(d), (1, 2)))
+    assert got.shape == (2, 9, 11, 2)
+    for i, r in enumerate((1, 2)):
+        p = np.pad(d, ((0, 0), (r, r), (r, r)), mode="edge")
+        box = np.mean([p[:, a:a + 9, b:b + 11] for a in range(2 * r + 1)
+                       for b in range(2 * r + 1)], axis=0)
+        np.testing.assert_allclose(got[..., i], d - box, atol=1e-5)
+    # a 9 px spike on a flat map: the r = 1 channel holds 9 - 1 = 8 px at the spike
+    spike = np.zeros((1, 5, 5), np.float32)
+    spike[0, 2, 2] = 9.0
+    assert float(local_detail(jnp.asarray(spike), (1,))[0, 2, 2, 0]) == pytest.approx(8.0)
+
+    c = load_config("configs/smoke.py")
+    c.model.cond_dini_detail = True
+    c.model.cond_warp = True
+    cfg = model_config(c)
+    v = init_model_variables(cfg, jax.random.PRNGKey(0), 64, 128)
+    left = jax.random.uniform(jax.random.PRNGKey(2), (1, 64, 128, 3), minval=-1, maxval=1)
+    out = StereoDiffuer(cfg).apply(v, left, jnp.roll(left, -3, axis=2))
+    cc = cfg.cond_channels + 3 * cfg.cond_image
+    nd = len(cfg.detail_radii)
+    assert out.condition.shape[-1] == cc + nd + 3 + 1
+    np.testing.assert_allclose(out.condition[-1, ..., cc:cc + nd],
+                               local_detail(out.disp_init[-1], cfg.detail_radii), atol=1e-4)
+
+
+@pytest.mark.parametrize("noised", ["target", "initial"])
+def test_train_noised_chooses_what_the_forward_process_noises(noised, random_smoke_batch,
+                                                              monkeypatch):
+    # With the noise removed (q_sample returns its y0) and the U-Net replaced by the identity
+    # (y0_hat = y), the refined map is whatever was noised: the ground truth ("target", the
+    # paper; refined EPE 0) or the initial map ("initial"; refined EPE = the initial EPE).
+    c = load_config("configs/smoke.py")
+    c.diffusion.train_noised = noised
+    c.diffusion.train_refine_scales = (2,)
+    settings = step_lib.StepSettings.from_config(c)
+    assert settings.noised == noised
+    state = step_lib.create_train_state(c, jax.random.PRNGKey(0))
+    monkeypatch.setattr(step_lib.sched_lib, "q_sample", lambda sch, y0, j, eps: y0)
+    monkeypatch.setattr(StereoDiffuer, "denoise", lambda self, y, j, cond: y)
+    batch = random_smoke_batch()
+    _, (m, _) = jax.jit(lambda p: step_lib.compute_loss(
+        p, state.batch_stats, batch, jax.random.PRNGKey(1), settings))(state.params)
+    ref = float(m["epe_ref_teacher_forced"])
+    if noised == "target":
+        assert ref < 1e-3
+    else:
+        assert ref == pytest.approx(float(m["epe_init"]), rel=1e-4) and ref > 1.0
+    c.diffusion.train_noised = "gt"
+    with pytest.raises(ValueError, match="train_noised"):
+        step_lib.StepSettings.from_config(c)

@@ -76,6 +76,13 @@ class ModelConfig:
     # minus the right image sampled at x - D_ini (3 channels), at the U-Net's resolution.
     # It marks where D_ini is wrong, the cue classic refinement networks are given.
     cond_warp: bool = False
+    # Ours, off in the paper's config (issue 7): the initial map's local detail in pixels,
+    # D_ini - box_{2r+1}(D_ini) for r in `detail_radii`, one channel each, at the U-Net's
+    # resolution. norm(D_ini) alone holds a 1 px error as 2/max_disp units next to O(1)
+    # channels of C' and the image: no refiner learned from it (a frozen-stereo probe: a CNN
+    # refiner's held-out EPE 1.436 -> 1.434 px without these channels, -> 1.352 with them).
+    cond_dini_detail: bool = False
+    detail_radii: tuple = (1, 2, 4)
     # The diffusion condition (issue 8, the paper's "diffusion without SAP" row):
     # "dini_and_cprime" (the paper: C' and norm(D_ini)) or "dini_only" (no SAP, no
     # cross-attention: the U-Net sees norm(D_ini), and the image with cond_image).
@@ -168,7 +175,7 @@ class StereoOutputs:
 
     disp_init: jax.Array  # [K, B, H, W] initial disparities (K = model.scales), px, k=0 coarsest
     confidence: tuple  # K arrays [B, H/2^(s+1), W/2^(s+1)]: peak probability per scale
-    condition: jax.Array  # [K, B, H/r, W/r, cond_channels (+ 3) + 1]: Cat(C'^k, [left], norm(D_ini^k))
+    condition: jax.Array  # [K, B, H/r, W/r, Cc]: Cat(C'^k, [left], [detail], [warp], norm(D_ini^k))
     saliency: Optional[jax.Array]  # [B, H/4, W/4, sap_channels]: the SAP map S of the left
     # image (None with condition="dini_only")
 
@@ -260,6 +267,9 @@ class StereoDiffuer(nn.Module):
             # condition, the only full-resolution cue of where edges are (C' is H/4 upsampled).
             img = resize_map(left.astype(jnp.float32), hr, wr)
             parts.append(jnp.broadcast_to(img[None], (K,) + img.shape))
+        if c.cond_dini_detail:
+            d_px = resize_map(dini.reshape(K * B, H, W), hr, wr)
+            parts.append(local_detail(d_px, c.detail_radii).reshape(K, B, hr, wr, -1))
         if c.cond_warp:
             lr_ = resize_map(left.astype(jnp.float32), hr, wr)
             rr_ = resize_map(right.astype(jnp.float32), hr, wr)
@@ -305,6 +315,18 @@ class StereoDiffuer(nn.Module):
         if self.cfg.residual_y0 and self.cfg.target == "disparity":
             out = cond[..., -1] + out
         return out
+
+
+def local_detail(d: jax.Array, radii: tuple) -> jax.Array:
+    """d [N, h, w] -> [N, h, w, len(radii)]: d minus its mean over the (2r + 1)^2 window
+    centred on each pixel, for each r (edge-replicated borders)."""
+    outs = []
+    for r in radii:
+        k = 2 * int(r) + 1
+        p = jnp.pad(d, ((0, 0), (r, r), (r, r)), mode="edge")
+        box = jax.lax.reduce_window(p, 0.0, jax.lax.add, (1, k, k), (1, 1, 1), "VALID")
+        outs.append(d - box / (k * k))
+    return jnp.stack(outs, axis=-1)
 
 
 def warp_right(right: jax.Array, disp: jax.Array) -> jax.Array:
