@@ -142,9 +142,12 @@ def aggregate(per_seed: Sequence[dict]) -> tuple[dict, dict]:
 # ----------------------------------------------------------------------------- rows
 
 
-def row_id(overrides: tuple, seed: int, train_steps: int) -> str:
-    """A stable folder name for one training run (its overrides, seed and budget)."""
-    text = json.dumps([list(map(list, overrides)), seed, train_steps], sort_keys=True)
+def row_id(overrides: tuple, seed: int, train_steps: int, config_text: str = "") -> str:
+    """A stable folder name for one training run: its overrides, seed and budget, and the
+    resolved config it trains (`config_text`), so that an edited recipe or another `--set`
+    starts new rows instead of reusing results and checkpoints of the old one."""
+    text = json.dumps([list(map(list, overrides)), seed, train_steps, config_text],
+                      sort_keys=True)
     tag = "-".join(f"{k.split('.')[-1]}_{v}" for k, v in overrides) or "full"
     return f"{tag}__seed{seed}__steps{train_steps}__{hashlib.sha1(text.encode()).hexdigest()[:8]}"
 
@@ -169,7 +172,7 @@ def run_row(recipe: str, overrides: tuple, seed: int, train_steps: Optional[int]
             sources: dict, eval_steps: Sequence[int], set_: Sequence[tuple] = ()) -> dict:
     """Trains one row (or resumes it) and scores it at each reverse-step count in
     `eval_steps`; the result is cached in OUT/rows/<row_id>/result.json."""
-    from stereodiff_jax.config_utils import apply_overrides, load_config
+    from stereodiff_jax.config_utils import apply_overrides, config_to_json, load_config
     from stereodiff_jax.heldout import score
     from stereodiff_jax.train_loop import train
     from stereodiff_jax.train_step import inference_variables
@@ -180,7 +183,7 @@ def run_row(recipe: str, overrides: tuple, seed: int, train_steps: Optional[int]
     steps = int(train_steps if train_steps is not None else config.train.num_steps)
     scale_budget(config, steps)
     apply_overrides(config, overrides)
-    rid = row_id(overrides, seed, steps)
+    rid = row_id(overrides, seed, steps, config_to_json(config))
     folder = os.path.join(out, "rows", rid)
     path = os.path.join(folder, "result.json")
     result = None

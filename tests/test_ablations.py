@@ -40,11 +40,14 @@ def test_tables_match_the_paper_and_share_the_full_row():
         full = [r for r in ablations.TABLES[name][1] if r.overrides == ablations.FULL]
         assert len(full) == 1 and full[0].paper == (1.52, 0.51)
     assert [r.paper for r in ablations.TABLES["steps"][1]][2] == (1.52, 0.51)
-    # The row id depends on overrides, seed and budget only, and is a valid folder name.
+    # The row id depends on overrides, seed, budget and resolved config, and is a valid
+    # folder name.
     a = ablations.row_id((("model.scales", 1),), 0, 480)
     assert a == ablations.row_id((("model.scales", 1),), 0, 480)
     assert a != ablations.row_id((("model.scales", 1),), 1, 480)
     assert a != ablations.row_id((("model.scales", 2),), 0, 480)
+    # an edited recipe (another resolved config) is another row
+    assert a != ablations.row_id((("model.scales", 1),), 0, 480, '{"model": {"norm": "group"}}')
     assert "/" not in a and a.startswith("scales_1__seed0__steps480")
 
 

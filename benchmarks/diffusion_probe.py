@@ -1,0 +1,180 @@
+"""What should the training step noise? The diffusion U-Net trained on a frozen stereo part.
+
+Same data as `refiner_probe.py` (the stereo part of a weights folder run once over
+training-seed and held-out crops of our generator). The conditions get the initial map's
+local detail (`model.cond_dini_detail`), and a fresh U-Net of the weights' config learns
+y0_hat = norm(D_ini) + U(y^[j], j, cond) with smooth L1 in pixels, for each way of forming
+the training input y^[j]:
+
+  target   q_sample(norm(gt), j, eps), j uniform in [0, T) (the paper's forward process);
+  initial  q_sample(norm(D_ini), j, eps), j uniform (`diffusion.train_noised = "initial"`);
+  chain    as `target`, but half of the examples sit at a sampler index and take the
+           state the reverse chain itself reaches there from the "dini" start (no gradient;
+           `diffusion.train_sampler_chain`).
+
+Each is scored on the held-out crops: 1 step (index 800) and 4 steps (800, 355, 88, 0) of the
+deterministic sampler from the "dini" start, and teacher-forced at each index (y^[j] noised
+from the ground truth: how much the U-Net reads the target out of y).
+
+    python benchmarks/diffusion_probe.py --weights weights/small_synthetic \\
+        --modes target,initial,chain --out benchmarks/results/diffusion_probe_small
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import optax  # noqa: E402
+
+from benchmarks.refiner_probe import errors, stereo_outputs  # noqa: E402
+from stereodiff_jax import schedule as sched_lib  # noqa: E402
+from stereodiff_jax import weights  # noqa: E402
+from stereodiff_jax.config_utils import model_config  # noqa: E402
+from stereodiff_jax.models.stereodiffuer import local_detail  # noqa: E402
+from stereodiff_jax.models.unet import ConditionalUNet  # noqa: E402
+from stereodiff_jax.sampler import reverse_sample  # noqa: E402
+
+INDICES = (0, 88, 355, 800)
+MODES = ("target", "initial", "chain")
+
+
+def with_detail(d: dict, radii) -> jnp.ndarray:
+    c = jnp.asarray(d["cond"])
+    return jnp.concatenate([c[..., :-1], local_detail(jnp.asarray(d["dini"]), radii),
+                            c[..., -1:]], axis=-1)
+
+
+def probe(train, val, mode, cfg, *, steps, lr, batch, seed) -> dict:
+    D = float(cfg.max_disp)
+    norm = lambda d: 2.0 * d / D - 1.0  # noqa: E731
+    denorm = lambda y: (y + 1.0) * D / 2.0  # noqa: E731
+    sch = sched_lib.cosine_schedule(1000, 0.008)
+    c_tr, g_tr = with_detail(train, cfg.detail_radii), jnp.asarray(train["gt"])
+    c_va, g_va = with_detail(val, cfg.detail_radii), np.asarray(val["gt"])
+    net = ConditionalUNet(cfg.unet_base, cfg.unet_mults, cfg.unet_res_blocks, cfg.unet_groups,
+                          cfg.time_dim, cfg.time_hidden)
+    h, w = c_tr.shape[1:3]
+    params = net.init(jax.random.PRNGKey(seed), jnp.zeros((1, h, w)), jnp.zeros((1,), jnp.int32),
+                      c_tr[:1])
+    opt = optax.adam(optax.warmup_cosine_decay_schedule(0.0, lr, 30, steps, 0.05 * lr))
+    ost = opt.init(params)
+    denoise = lambda p, y, j, c: c[..., -1] + net.apply(p, y, j, c)  # noqa: E731
+    a = lambda t: sch.sqrt_alpha_bar[t][:, None, None]  # noqa: E731
+    b = lambda t: sch.sqrt_one_minus_alpha_bar[t][:, None, None]  # noqa: E731
+
+    def loss(p, c, gt, key):
+        k1, k2, k3 = jax.random.split(key, 3)
+        n = gt.shape[0]
+        j = jax.random.randint(k1, (n,), 0, 1000)
+        eps = jax.random.normal(k2, gt.shape)
+        y = sched_lib.q_sample(sch, c[..., -1] if mode == "initial" else norm(gt), j, eps)
+        if mode == "chain":
+            pos = jax.random.randint(k3, (n,), 0, len(INDICES))
+            on = jax.random.uniform(jax.random.fold_in(k3, 1), (n,)) < 0.5
+            frozen = jax.lax.stop_gradient(p)
+            desc = INDICES[::-1]
+            yy = sched_lib.q_sample(sch, c[..., -1], jnp.full((n,), desc[0]), eps)
+            states = [yy]
+            for jc, jn in zip(desc[:-1], desc[1:]):
+                jc_, jn_ = jnp.full((n,), jc), jnp.full((n,), jn)
+                y0p = jnp.clip(jax.lax.stop_gradient(denoise(frozen, yy, jc_, c)), -1.0, 1.0)
+                yy = a(jn_) * y0p + b(jn_) * (yy - a(jc_) * y0p) / b(jc_)
+                states.append(yy)
+            states = jnp.stack(states)
+            at = jnp.take_along_axis(states, (len(INDICES) - 1 - pos)[None, :, None, None],
+                                     axis=0)[0]
+            y = jnp.where(on[:, None, None], at, y)
+            j = jnp.where(on, jnp.asarray(INDICES)[pos], j)
+        return optax.huber_loss(denorm(denoise(p, y, j, c)), gt, delta=1.0).mean()
+
+    @jax.jit
+    def step(p, s, c, gt, key):
+        grads = jax.grad(loss)(p, c, gt, key)
+        upd, s = opt.update(grads, s, p)
+        return optax.apply_updates(p, upd), s
+
+    rng = np.random.default_rng(seed)
+    key = jax.random.PRNGKey(seed + 1)
+    t0 = time.time()
+    for _ in range(steps):
+        idx = rng.integers(0, c_tr.shape[0], batch)
+        key, k = jax.random.split(key)
+        params, ost = step(params, ost, c_tr[idx], g_tr[idx], k)
+    seconds = time.time() - t0
+
+    @functools.partial(jax.jit, static_argnums=2)
+    def sample(p, c, indices):
+        n = c.shape[0]
+        noise = jax.random.normal(jax.random.PRNGKey(7), c.shape[:-1])
+        y = sched_lib.q_sample(sch, c[..., -1], jnp.full((n,), max(indices)), noise)
+        return denorm(reverse_sample(lambda y_, j_, c_: denoise(p, y_, j_, c_), sch, indices,
+                                     y, c, clip_y0=(-1.0, 1.0)))
+
+    out = {"mode": mode, "train_seconds": seconds,
+           "initial": errors(np.asarray(val["dini"]), g_va, D),
+           "1_step": errors(np.asarray(sample(params, c_va, (800,))), g_va, D),
+           "4_steps": errors(np.asarray(sample(params, c_va, INDICES)), g_va, D),
+           "teacher_forced": {}}
+    n = g_va.shape[0]
+    for jj in INDICES:
+        jv = jnp.full((n,), jj)
+        y = sched_lib.q_sample(sch, norm(jnp.asarray(g_va)), jv,
+                               jax.random.normal(jax.random.PRNGKey(3), g_va.shape))
+        out["teacher_forced"][str(jj)] = errors(np.asarray(denorm(denoise(params, y, jv, c_va))),
+                                                g_va, D)
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--weights", default="weights/small_synthetic")
+    ap.add_argument("--modes", default=",".join(MODES))
+    ap.add_argument("--train_pairs", type=int, default=160)
+    ap.add_argument("--val_pairs", type=int, default=24)
+    ap.add_argument("--steps", type=int, default=400)
+    ap.add_argument("--batch", type=int, default=2)
+    ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default=None, help="path without extension (.json)")
+    a = ap.parse_args(argv)
+    modes = a.modes.split(",")
+    bad = [m for m in modes if m not in MODES]
+    if bad:
+        raise SystemExit(f"--modes: unknown {bad}; choose from {MODES}")
+    variables, config = weights.load_weights(a.weights)
+    cfg = model_config(config)
+    seed = int(config.data.synthetic_seed)
+    train = stereo_outputs(variables, config, seed, a.train_pairs)
+    val = stereo_outputs(variables, config, seed + 1, a.val_pairs)
+    rows = []
+    for mode in modes:
+        r = probe(train, val, mode, cfg, steps=a.steps, lr=a.lr, batch=a.batch, seed=a.seed)
+        rows.append(r)
+        fmt = lambda e: f"{e['all']:.3f} (edge {e['edge']:.3f}, non-edge {e['non_edge']:.3f})"  # noqa: E731
+        tf = " ".join(f"{j}: {e['all']:.3f}" for j, e in r["teacher_forced"].items())
+        print(f"{mode:8s} initial {fmt(r['initial'])} | 1 step {fmt(r['1_step'])} | 4 steps "
+              f"{fmt(r['4_steps'])} | teacher-forced {tf}  ({r['train_seconds']:.0f} s)",
+              flush=True)
+    if a.out:
+        os.makedirs(os.path.dirname(a.out) or ".", exist_ok=True)
+        with open(a.out + ".json", "w") as f:
+            json.dump({"weights": a.weights, "steps": a.steps, "batch": a.batch, "lr": a.lr,
+                       "train_pairs": a.train_pairs, "val_pairs": a.val_pairs, "rows": rows},
+                      f, indent=1)
+        print("wrote", a.out + ".json")
+
+
+if __name__ == "__main__":
+    main()
