@@ -36,12 +36,17 @@ def get_config():
     # Start the sampler from norm(D_ini) noised to index 800 (what training saw there: 0.305 of
     # the signal) rather than pure noise; measured 1.865 vs 1.988 px after one step (issue 7 (a)).
     c.diffusion.start = "dini"
-    # Half of the training examples draw j from the sampler's own indices (800, 355, 88, 0).
-    c.diffusion.train_sampler_index_fraction = 0.5
-    # ... and see the input the sampler gives at that index (its start, or one emulated reverse
-    # step from its own estimate) instead of the noised target: the 4-step chain degraded at
-    # every step without it (issue 7: 1.99 -> 2.01 -> 2.33 -> 2.57 px from index 800 to 0).
-    c.diffusion.train_sampler_inputs = True
+    # Training noises the initial map, not the target (ours, issue 7): y^[j] =
+    # q_sample(norm(D_ini), j), so the U-Net never learns to read the target out of y, which
+    # at inference holds its own estimate. Frozen-stereo probe (held-out EPE, initial 1.436):
+    # noised target 1.393 after 1 step / 1.507 after 4; noised target + the sampler's own
+    # chain for half the examples 1.353 / 1.340; noised initial map 1.315 / 1.312.
+    c.diffusion.train_noised = "initial"
+    # Sampler-index draws and the sampler's inputs (train_sampler_index_fraction = 0.5,
+    # train_sampler_inputs) were the previous recipe's answer to the same exposure bias;
+    # with the initial map noised they are not needed (the probe above drew j uniformly).
+    c.diffusion.train_sampler_index_fraction = 0.0
+    c.diffusion.train_sampler_inputs = False
     # The CPU recipe (issue 7); the paper leaves all of these open. GroupNorm: batch 2 gives
     # BatchNorm 16 values per channel at the hourglass bottleneck and running averages that
     # do not match training's batch statistics.
@@ -49,6 +54,10 @@ def get_config():
     # The condition also carries the left image (full resolution): C' is H/4 upsampled, so
     # without it the U-Net has no cue of where an edge lies within 4 px. Not the paper's.
     m.cond_image = True
+    # ... and the initial map's local detail in pixels (D_ini - box(D_ini) at radii 1, 2, 4;
+    # ours, issue 7): in norm(D_ini) a 1 px error is 1/32 unit, which no refiner learned to
+    # read (benchmarks/refiner_probe.py, CNN refiner: 1.436 -> 1.436 px without, 1.352 with).
+    m.cond_dini_detail = True
     # Measured and not adopted (issue 7, benchmarks/results/learning_curve_small_v3_*):
     # model.target = "residual" (residual_scale 8 px), model.cond_warp and
     # diffusion.train_sampler_chain; with all three the refinement became neutral

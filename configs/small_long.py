@@ -1,8 +1,8 @@
 """The longer CPU recipe behind the shipped weights (weights/small_synthetic): configs/small.py
-trained for 1,100 steps (about 45 minutes on 2 CPU cores) instead of the demo's 480.
+trained for 1,100 steps (about 30-45 minutes on 2 CPU cores) instead of the demo's 480.
 
     python benchmarks/learning_curve.py --config configs/small_long.py --minutes 48 \
-        --workdir runs/curve_long --out benchmarks/results/learning_curve_small_long
+        --workdir runs/curve_long_v4 --out benchmarks/results/learning_curve_small_long
 """
 
 from configs import small

@@ -120,7 +120,7 @@ def test_warp_right_samples_linearly_and_the_condition_carries_the_photometric_e
     left = jax.random.uniform(jax.random.PRNGKey(2), (1, 64, 128, 3), minval=-1, maxval=1)
     right = jnp.roll(left, -3, axis=2)
     out = StereoDiffuer(cfg).apply(v, left, right)
-    cc = cfg.cond_channels + 3 * cfg.cond_image
+    cc = cfg.cond_channels + 3 * cfg.cond_image + len(cfg.detail_radii) * cfg.cond_dini_detail
     assert out.condition.shape[-1] == cc + 3 + 1
     expect = left - warp_right(right, out.disp_init[-1])
     np.testing.assert_allclose(out.condition[-1, ..., cc:cc + 3], resize_map(expect, 64, 128),

@@ -80,7 +80,8 @@ class ModelConfig:
     # D_ini - box_{2r+1}(D_ini) for r in `detail_radii`, one channel each, at the U-Net's
     # resolution. norm(D_ini) alone holds a 1 px error as 2/max_disp units next to O(1)
     # channels of C' and the image: no refiner learned from it (a frozen-stereo probe: a CNN
-    # refiner's held-out EPE 1.436 -> 1.434 px without these channels, -> 1.352 with them).
+    # refiner's held-out EPE 1.436 -> 1.436 px without these channels, -> 1.352 with them;
+    # benchmarks/refiner_probe.py).
     cond_dini_detail: bool = False
     detail_radii: tuple = (1, 2, 4)
     # The diffusion condition (issue 8, the paper's "diffusion without SAP" row):
