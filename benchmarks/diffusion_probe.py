@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import functools
-import json
 import os
 import sys
 import time
@@ -37,10 +36,8 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import optax  # noqa: E402
 
-from benchmarks.refiner_probe import errors, stereo_outputs  # noqa: E402
+from benchmarks.refiner_probe import add_probe_args, errors, probe_data, write_result  # noqa: E402
 from stereodiff_jax import schedule as sched_lib  # noqa: E402
-from stereodiff_jax import weights  # noqa: E402
-from stereodiff_jax.config_utils import model_config  # noqa: E402
 from stereodiff_jax.models.stereodiffuer import local_detail  # noqa: E402
 from stereodiff_jax.models.unet import ConditionalUNet  # noqa: E402
 from stereodiff_jax.sampler import reverse_sample  # noqa: E402
@@ -139,25 +136,14 @@ def probe(train, val, mode, cfg, *, steps, lr, batch, seed) -> dict:
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--weights", default="weights/small_synthetic")
     ap.add_argument("--modes", default=",".join(MODES))
-    ap.add_argument("--train_pairs", type=int, default=160)
-    ap.add_argument("--val_pairs", type=int, default=24)
-    ap.add_argument("--steps", type=int, default=400)
-    ap.add_argument("--batch", type=int, default=2)
-    ap.add_argument("--lr", type=float, default=1e-3)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", default=None, help="path without extension (.json)")
+    add_probe_args(ap, steps=400, batch=2)
     a = ap.parse_args(argv)
     modes = a.modes.split(",")
     bad = [m for m in modes if m not in MODES]
     if bad:
         raise SystemExit(f"--modes: unknown {bad}; choose from {MODES}")
-    variables, config = weights.load_weights(a.weights)
-    cfg = model_config(config)
-    seed = int(config.data.synthetic_seed)
-    train = stereo_outputs(variables, config, seed, a.train_pairs)
-    val = stereo_outputs(variables, config, seed + 1, a.val_pairs)
+    cfg, train, val = probe_data(a)
     rows = []
     for mode in modes:
         r = probe(train, val, mode, cfg, steps=a.steps, lr=a.lr, batch=a.batch, seed=a.seed)
@@ -167,14 +153,7 @@ def main(argv=None):
         print(f"{mode:8s} initial {fmt(r['initial'])} | 1 step {fmt(r['1_step'])} | 4 steps "
               f"{fmt(r['4_steps'])} | teacher-forced {tf}  ({r['train_seconds']:.0f} s)",
               flush=True)
-    if a.out:
-        os.makedirs(os.path.dirname(a.out) or ".", exist_ok=True)
-        with open(a.out + ".json", "w") as f:
-            json.dump({"weights": a.weights, "steps": a.steps, "batch": a.batch, "lr": a.lr,
-                       "train_pairs": a.train_pairs, "val_pairs": a.val_pairs, "rows": rows},
-                      f, indent=1)
-        print("wrote", a.out + ".json")
-
+    write_result(a, rows)
 
 if __name__ == "__main__":
     main()

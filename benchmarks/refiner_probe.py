@@ -147,25 +147,45 @@ def probe(train: dict, val: dict, code: str, cfg, *, steps: int, lr: float, batc
     return out
 
 
-def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+def add_probe_args(ap: argparse.ArgumentParser, steps: int, batch: int) -> None:
+    """The arguments both probes take (data, budget, output)."""
     ap.add_argument("--weights", default="weights/small_synthetic")
-    ap.add_argument("--inputs", default="cin,cinq,cinl,cinm",
-                    help="comma-separated input codes (see the module docstring)")
     ap.add_argument("--train_pairs", type=int, default=160)
     ap.add_argument("--val_pairs", type=int, default=24)
-    ap.add_argument("--steps", type=int, default=600)
-    ap.add_argument("--batch", type=int, default=4)
+    ap.add_argument("--steps", type=int, default=steps)
+    ap.add_argument("--batch", type=int, default=batch)
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None, help="path without extension (.json)")
-    a = ap.parse_args(argv)
+
+
+def probe_data(a):
+    """(model config, training-seed outputs, held-out outputs) of the weights' stereo part."""
     variables, config = weights.load_weights(a.weights)
-    cfg = model_config(config)
     seed = int(config.data.synthetic_seed)
-    train = stereo_outputs(variables, config, seed, a.train_pairs)
-    val = stereo_outputs(variables, config, seed + 1, a.val_pairs)
+    return (model_config(config), stereo_outputs(variables, config, seed, a.train_pairs),
+            stereo_outputs(variables, config, seed + 1, a.val_pairs))
+
+
+def write_result(a, rows: list, **extra) -> None:
+    if not a.out:
+        return
+    os.makedirs(os.path.dirname(a.out) or ".", exist_ok=True)
+    with open(a.out + ".json", "w") as f:
+        json.dump({"weights": a.weights, "steps": a.steps, "batch": a.batch, "lr": a.lr,
+                   "train_pairs": a.train_pairs, "val_pairs": a.val_pairs, **extra,
+                   "rows": rows}, f, indent=1)
+    print("wrote", a.out + ".json")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--inputs", default="cin,cinq,cinl,cinm",
+                    help="comma-separated input codes (see the module docstring)")
+    add_probe_args(ap, steps=600, batch=4)
+    a = ap.parse_args(argv)
+    cfg, train, val = probe_data(a)
     rows = []
     for code in a.inputs.split(","):
         r = probe(train, val, code, cfg, steps=a.steps, lr=a.lr, batch=a.batch, seed=a.seed)
@@ -176,14 +196,7 @@ def main(argv=None):
               f"{h['refined']['edge']:.3f}, non-edge {h['initial']['non_edge']:.3f} -> "
               f"{h['refined']['non_edge']:.3f} | train {t['initial']['all']:.3f} -> "
               f"{t['refined']['all']:.3f}  ({r['train_seconds']:.0f} s)", flush=True)
-    if a.out:
-        os.makedirs(os.path.dirname(a.out) or ".", exist_ok=True)
-        with open(a.out + ".json", "w") as f:
-            json.dump({"weights": a.weights, "steps": a.steps, "batch": a.batch, "lr": a.lr,
-                       "train_pairs": a.train_pairs, "val_pairs": a.val_pairs,
-                       "crop": CROP, "rows": rows}, f, indent=1)
-        print("wrote", a.out + ".json")
-
+    write_result(a, rows, crop=CROP)
 
 if __name__ == "__main__":
     main()
