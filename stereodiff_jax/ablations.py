@@ -162,9 +162,10 @@ def scale_budget(config, steps: int) -> None:
     t.num_steps = int(steps)
 
 
-def _output_scores(scores: dict) -> dict:
-    """{dataset: {method: metrics}} -> {dataset: metrics of the model's output}."""
-    return {ds: {k: m["refined"][k] for k in SCORES if k in m["refined"]}
+def _output_scores(scores: dict, method: str = "refined") -> dict:
+    """{dataset: {method: metrics}} -> {dataset: metrics of one method} (default: the
+    model's output; "initial": the stereo part's map of the same run)."""
+    return {ds: {k: m[method][k] for k in SCORES if k in m[method]}
             for ds, m in scores.items()}
 
 
@@ -228,9 +229,15 @@ def build_table(name: str, rows: Sequence[Row], results: dict, seeds: Sequence[i
         n = str(row.eval_steps or default_steps)
         per_seed = [_output_scores(results[(row.overrides, s)]["by_steps"][n]) for s in seeds]
         mean, spread = aggregate(per_seed)
+        # The same run's initial map: the refinement's own gain (initial - output) does not
+        # carry the run-to-run spread of the stereo part, which every row also trains.
+        initial, _ = aggregate([_output_scores(results[(row.overrides, s)]["by_steps"][n],
+                                               "initial") for s in seeds])
+        gain = {ds: {k: initial[ds][k] - v for k, v in mean[ds].items() if k in initial[ds]}
+                for ds in mean}
         out_rows.append({"key": row.key, "name": row.name, "overrides": [list(o) for o in row.overrides],
                          "eval_steps": int(n), "ours": mean, "spread": spread,
-                         "paper": row.paper_dict})
+                         "initial": initial, "gain": gain, "paper": row.paper_dict})
     tau = {}
     for ds in DATASETS:
         if all(ds in r["ours"] for r in out_rows):
@@ -254,7 +261,8 @@ def table_markdown(t: dict, recipe: str, train_steps: int) -> str:
     head = ["Row"]
     for d in ds:
         head += [f"{d} EPE", f"{d} 3-px %"]
-    head += ["seed spread (EPE)", "paper KITTI 2015 3-px %", "paper Scene Flow EPE"]
+    head += ["seed spread (EPE)", "refinement gain (initial - ours, EPE)",
+             "paper KITTI 2015 3-px %", "paper Scene Flow EPE"]
     lines = [f"### {t['title']}", "",
              f"Recipe `{recipe}`, {train_steps} training steps per row, seeds "
              f"{', '.join(map(str, t['seeds']))}; ours = mean over seeds, pooled over pixels.",
@@ -264,6 +272,7 @@ def table_markdown(t: dict, recipe: str, train_steps: int) -> str:
         for d in ds:
             cells += [_f(r["ours"][d]["all_epe"]), _f(r["ours"][d]["all_bad_3px"], True)]
         cells.append(" / ".join(_f(r["spread"][d]["all_epe"]) for d in ds))
+        cells.append(" / ".join(_f(r.get("gain", {}).get(d, {}).get("all_epe")) for d in ds))
         cells += [f"{r['paper']['kitti2015_3px']:.2f}", _f(r["paper"]["sceneflow_epe"])]
         lines.append("| " + " | ".join(cells) + " |")
     if t.get("sgbm"):
@@ -271,7 +280,7 @@ def table_markdown(t: dict, recipe: str, train_steps: int) -> str:
         for d in ds:
             s = t["sgbm"].get(d, {})
             cells += [_f(s.get("all_epe")), _f(s.get("all_bad_3px"), True)]
-        cells += ["-", "-", "-"]
+        cells += ["-", "-", "-", "-"]
         lines.append("| " + " | ".join(cells) + " |")
     lines += ["", "Kendall's tau-b of our row order against the paper's (1 = same order): "
               + ", ".join(f"{k} {_f(v)}" for k, v in t["kendall_tau"].items()), ""]

@@ -71,7 +71,9 @@ def test_build_table_orders_and_formats():
     assert t["kendall_tau"]["synthetic_epe_vs_sceneflow_epe"] == pytest.approx(1.0)
     assert t["kendall_tau"]["motorcycle_epe_vs_sceneflow_epe"] == pytest.approx(-1.0)
     md = ablations.table_markdown(t, "configs/small.py", 480)
-    assert "| Large (H/4) | 3.10 | 31.0 | 1.00 | 31.0 | 0.20 / 0.00 | 2.03 | 1.30 |" in md
+    assert ("| Large (H/4) | 3.10 | 31.0 | 1.00 | 31.0 | 0.20 / 0.00 | 5.90 / 8.00 | 2.03 | 1.30 |"
+            in md)
+    assert t["rows"][0]["gain"]["synthetic"]["all_epe"] == pytest.approx(9.0 - 3.1)
     assert "OpenCV SGBM (reference) | 2.50 | 20.0" in md  # bad-3 fractions shown in %
 
 
