@@ -11,6 +11,12 @@ the training input y^[j]:
   chain    as `target`, but half of the examples sit at a sampler index and take the
            state the reverse chain itself reaches there from the "dini" start (no gradient;
            `diffusion.train_sampler_chain`).
+  selfcond as `initial`, and the U-Net also sees its previous estimate E (self-conditioning,
+           Chen et al. 2022, "Analog Bits"): E - D_ini in px and the photometric error
+           left - right(x - E), so that a later step can check the earlier one against the
+           images. E = D_ini on a first pass; in training, half of the examples take E from a
+           first pass of the same (y, j) without gradient; in the sampler, E is the previous
+           step's y0_hat.
 
 Each is scored on the held-out crops: 1 step (index 800) and 4 steps (800, 355, 88, 0) of the
 deterministic sampler from the "dini" start, and teacher-forced at each index (y^[j] noised
@@ -38,18 +44,26 @@ import optax  # noqa: E402
 
 from benchmarks.refiner_probe import add_probe_args, errors, probe_data, write_result  # noqa: E402
 from stereodiff_jax import schedule as sched_lib  # noqa: E402
-from stereodiff_jax.models.stereodiffuer import local_detail  # noqa: E402
+from stereodiff_jax.models.stereodiffuer import local_detail, warp_right  # noqa: E402
 from stereodiff_jax.models.unet import ConditionalUNet  # noqa: E402
 from stereodiff_jax.sampler import reverse_sample  # noqa: E402
 
 INDICES = (0, 88, 355, 800)
-MODES = ("target", "initial", "chain")
+MODES = ("target", "initial", "chain", "selfcond")
 
 
 def with_detail(d: dict, radii) -> jnp.ndarray:
     c = jnp.asarray(d["cond"])
     return jnp.concatenate([c[..., :-1], local_detail(jnp.asarray(d["dini"]), radii),
                             c[..., -1:]], axis=-1)
+
+
+def self_cond(c, right, left, est, D):
+    """The condition plus the previous estimate's channels (before norm(D_ini), the last):
+    est - D_ini in px and left - right(x - est)."""
+    dini = (c[..., -1] + 1.0) * D / 2.0
+    extra = jnp.concatenate([(est - dini)[..., None], left - warp_right(right, est)], axis=-1)
+    return jnp.concatenate([c[..., :-1], extra, c[..., -1:]], axis=-1)
 
 
 def probe(train, val, mode, cfg, *, steps, lr, batch, seed) -> dict:
@@ -59,23 +73,43 @@ def probe(train, val, mode, cfg, *, steps, lr, batch, seed) -> dict:
     sch = sched_lib.cosine_schedule(1000, 0.008)
     c_tr, g_tr = with_detail(train, cfg.detail_radii), jnp.asarray(train["gt"])
     c_va, g_va = with_detail(val, cfg.detail_radii), np.asarray(val["gt"])
+    sc = mode == "selfcond"
+    # Images for the self-conditioning warp (indexed with the conditions).
+    im_tr = jnp.asarray(np.stack([train["left"], train["right"]], 1))
+    im_va = jnp.asarray(np.stack([val["left"], val["right"]], 1))
     net = ConditionalUNet(cfg.unet_base, cfg.unet_mults, cfg.unet_res_blocks, cfg.unet_groups,
                           cfg.time_dim, cfg.time_hidden)
     h, w = c_tr.shape[1:3]
+    c0 = c_tr[:1]
+    if sc:
+        c0 = self_cond(c0, im_tr[:1, 1], im_tr[:1, 0], denorm(c0[..., -1]), D)
     params = net.init(jax.random.PRNGKey(seed), jnp.zeros((1, h, w)), jnp.zeros((1,), jnp.int32),
-                      c_tr[:1])
+                      c0)
     opt = optax.adam(optax.warmup_cosine_decay_schedule(0.0, lr, 30, steps, 0.05 * lr))
     ost = opt.init(params)
-    denoise = lambda p, y, j, c: c[..., -1] + net.apply(p, y, j, c)  # noqa: E731
+    _denoise = lambda p, y, j, c: c[..., -1] + net.apply(p, y, j, c)  # noqa: E731
+
+    def denoise(p, y, j, c, im=None, est=None):
+        """y0_hat; for selfcond, `est` (px) is the previous estimate (None: D_ini)."""
+        if not sc:
+            return _denoise(p, y, j, c)
+        est = denorm(c[..., -1]) if est is None else est
+        return _denoise(p, y, j, self_cond(c, im[:, 1], im[:, 0], est, D))
     a = lambda t: sch.sqrt_alpha_bar[t][:, None, None]  # noqa: E731
     b = lambda t: sch.sqrt_one_minus_alpha_bar[t][:, None, None]  # noqa: E731
 
-    def loss(p, c, gt, key):
+    def loss(p, c, gt, im, key):
         k1, k2, k3 = jax.random.split(key, 3)
         n = gt.shape[0]
         j = jax.random.randint(k1, (n,), 0, 1000)
         eps = jax.random.normal(k2, gt.shape)
-        y = sched_lib.q_sample(sch, c[..., -1] if mode == "initial" else norm(gt), j, eps)
+        y = sched_lib.q_sample(sch, c[..., -1] if mode in ("initial", "selfcond") else norm(gt),
+                               j, eps)
+        if sc:
+            first = jax.lax.stop_gradient(denorm(jnp.clip(denoise(p, y, j, c, im), -1.0, 1.0)))
+            on = jax.random.uniform(k3, (n,)) < 0.5
+            est = jnp.where(on[:, None, None], first, denorm(c[..., -1]))
+            return optax.huber_loss(denorm(denoise(p, y, j, c, im, est)), gt, delta=1.0).mean()
         if mode == "chain":
             pos = jax.random.randint(k3, (n,), 0, len(INDICES))
             on = jax.random.uniform(jax.random.fold_in(k3, 1), (n,)) < 0.5
@@ -96,8 +130,8 @@ def probe(train, val, mode, cfg, *, steps, lr, batch, seed) -> dict:
         return optax.huber_loss(denorm(denoise(p, y, j, c)), gt, delta=1.0).mean()
 
     @jax.jit
-    def step(p, s, c, gt, key):
-        grads = jax.grad(loss)(p, c, gt, key)
+    def step(p, s, c, gt, im, key):
+        grads = jax.grad(loss)(p, c, gt, im, key)
         upd, s = opt.update(grads, s, p)
         return optax.apply_updates(p, upd), s
 
@@ -107,29 +141,39 @@ def probe(train, val, mode, cfg, *, steps, lr, batch, seed) -> dict:
     for _ in range(steps):
         idx = rng.integers(0, c_tr.shape[0], batch)
         key, k = jax.random.split(key)
-        params, ost = step(params, ost, c_tr[idx], g_tr[idx], k)
+        params, ost = step(params, ost, c_tr[idx], g_tr[idx], im_tr[idx], k)
     seconds = time.time() - t0
 
-    @functools.partial(jax.jit, static_argnums=2)
-    def sample(p, c, indices):
+    @functools.partial(jax.jit, static_argnums=3)
+    def sample(p, c, im, indices):
         n = c.shape[0]
         noise = jax.random.normal(jax.random.PRNGKey(7), c.shape[:-1])
         y = sched_lib.q_sample(sch, c[..., -1], jnp.full((n,), max(indices)), noise)
-        return denorm(reverse_sample(lambda y_, j_, c_: denoise(p, y_, j_, c_), sch, indices,
-                                     y, c, clip_y0=(-1.0, 1.0)))
+        if not sc:
+            return denorm(reverse_sample(lambda y_, j_, c_: denoise(p, y_, j_, c_), sch,
+                                         indices, y, c, clip_y0=(-1.0, 1.0)))
+        # The same deterministic steps as reverse_sample, carrying the previous y0_hat.
+        desc, est = sorted(indices)[::-1], None
+        for jc, jn in zip(desc, desc[1:] + desc[-1:]):
+            jc_, jn_ = jnp.full((n,), jc), jnp.full((n,), jn)
+            y0 = jnp.clip(denoise(p, y, jc_, c, im, est), -1.0, 1.0)
+            y = a(jn_) * y0 + b(jn_) * (y - a(jc_) * y0) / b(jc_)
+            est = denorm(y0)
+        return est
 
     out = {"mode": mode, "train_seconds": seconds,
            "initial": errors(np.asarray(val["dini"]), g_va, D),
-           "1_step": errors(np.asarray(sample(params, c_va, (800,))), g_va, D),
-           "4_steps": errors(np.asarray(sample(params, c_va, INDICES)), g_va, D),
+           "1_step": errors(np.asarray(sample(params, c_va, im_va, (800,))), g_va, D),
+           "2_steps": errors(np.asarray(sample(params, c_va, im_va, (0, 800))), g_va, D),
+           "4_steps": errors(np.asarray(sample(params, c_va, im_va, INDICES)), g_va, D),
            "teacher_forced": {}}
     n = g_va.shape[0]
     for jj in INDICES:
         jv = jnp.full((n,), jj)
         y = sched_lib.q_sample(sch, norm(jnp.asarray(g_va)), jv,
                                jax.random.normal(jax.random.PRNGKey(3), g_va.shape))
-        out["teacher_forced"][str(jj)] = errors(np.asarray(denorm(denoise(params, y, jv, c_va))),
-                                                g_va, D)
+        out["teacher_forced"][str(jj)] = errors(
+            np.asarray(denorm(denoise(params, y, jv, c_va, im_va))), g_va, D)
     return out
 
 
@@ -150,8 +194,9 @@ def main(argv=None):
         rows.append(r)
         fmt = lambda e: f"{e['all']:.3f} (edge {e['edge']:.3f}, non-edge {e['non_edge']:.3f})"  # noqa: E731
         tf = " ".join(f"{j}: {e['all']:.3f}" for j, e in r["teacher_forced"].items())
-        print(f"{mode:8s} initial {fmt(r['initial'])} | 1 step {fmt(r['1_step'])} | 4 steps "
-              f"{fmt(r['4_steps'])} | teacher-forced {tf}  ({r['train_seconds']:.0f} s)",
+        print(f"{mode:8s} initial {fmt(r['initial'])} | 1 step {fmt(r['1_step'])} | 2 steps "
+              f"{fmt(r['2_steps'])} | 4 steps {fmt(r['4_steps'])} | teacher-forced {tf}  "
+              f"({r['train_seconds']:.0f} s)",
               flush=True)
     write_result(a, rows)
 
