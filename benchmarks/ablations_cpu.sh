@@ -1,15 +1,22 @@
 #!/bin/bash
 # CPU-scale ablation tables (issue 8): every row of the paper's four tables on the CPU
-# recipe (configs/small.py) at 240 training steps per row (half the demo budget, so all 19
-# runs fit one 3-hour session on 2 cores), seeds 0 and 1 for the refinement table.
+# recipe (configs/small.py) at 240 training steps per row (half the demo budget), seeds 0
+# and 1 for the refinement table. About 13 minutes per row with a U-Net (3.3 s per step
+# in a lane), 7 with none.
 # Two lanes, one per core (measured: two single-core processes train 1.12x the steps per
-# second of one two-thread process on this machine). Resumable: rerun the same script;
-# finished rows are skipped, unfinished ones resume (results in runs/ablations/).
+# second of one two-thread process on this machine).
+# Resumable: rerun the same script. Finished rows are skipped: their results are committed
+# under benchmarks/results/ablations_cpu/rows/ and copied into $OUT first (checkpoints are
+# not committed: a row that had not finished restarts). At the end the tables and every
+# row's result.json are copied back to benchmarks/results/ablations_cpu/.
 cd "$(dirname "$0")/.."
 STEPS=${STEPS:-240}
 OUT=${OUT:-runs/ablations}
+RES=benchmarks/results/ablations_cpu
 A=".venv/bin/python -u -m stereodiff_jax.ablations --recipe configs/small.py --out $OUT --train_steps $STEPS"
-mkdir -p "$OUT"
+mkdir -p "$OUT/rows"
+[ -d "$RES/rows" ] && cp -rn "$RES/rows/." "$OUT/rows/"
+[ -f "$RES/sgbm.json" ] && cp -n "$RES/sgbm.json" "$OUT/"
 lane_a() {
   $A --table refinement --seeds 0 && $A --table steps --seeds 0 && \
   $A --table pyramid --seeds 0 && $A --table sap --seeds 0
@@ -25,6 +32,7 @@ taskset -c 1 bash -c "$(declare -f lane_b); A='$A'; OUT='$OUT'; lane_b" > "$OUT/
 PB=$!
 wait $PA; RA=$?; wait $PB; RB=$?
 [ $RA -eq 0 ] && [ $RB -eq 0 ] || { echo "a lane failed (a=$RA b=$RB); see $OUT/lane_*.log"; exit 1; }
-# Every row is cached now: write the complete tables.
+# Every row is cached now: write the complete tables, then keep them with the row results.
 $A --table refinement --seeds 0,1 && $A --table steps --seeds 0 && \
-$A --table pyramid --seeds 0 && $A --table sap --seeds 0 && $A --table attention --seeds 0
+$A --table pyramid --seeds 0 && $A --table sap --seeds 0 && $A --table attention --seeds 0 && \
+benchmarks/ablations_keep.sh "$OUT" "$RES"

@@ -246,6 +246,11 @@ def build_table(name: str, rows: Sequence[Row], results: dict, seeds: Sequence[i
                 ours, [r["paper"]["sceneflow_epe"] for r in out_rows])
             tau[f"{ds}_epe_vs_kitti2015_3px"] = kendall_tau(
                 ours, [r["paper"]["kitti2015_3px"] for r in out_rows])
+            # The same against the refinement's own gain (a larger gain ranks like a lower
+            # paper EPE), which does not carry the stereo part's run-to-run spread.
+            tau[f"{ds}_gain_vs_sceneflow_epe"] = kendall_tau(
+                [-r["gain"][ds]["all_epe"] for r in out_rows],
+                [r["paper"]["sceneflow_epe"] for r in out_rows])
     return {"table": name, "title": title, "rows": out_rows, "kendall_tau": tau,
             "seeds": list(seeds), "sgbm": sgbm}
 

@@ -70,6 +70,8 @@ def test_build_table_orders_and_formats():
     assert all(r["spread"]["synthetic"]["all_epe"] == pytest.approx(0.2) for r in t["rows"])
     assert t["kendall_tau"]["synthetic_epe_vs_sceneflow_epe"] == pytest.approx(1.0)
     assert t["kendall_tau"]["motorcycle_epe_vs_sceneflow_epe"] == pytest.approx(-1.0)
+    # initial 9.0 everywhere: the gain grows down the table as the paper's EPE falls
+    assert t["kendall_tau"]["synthetic_gain_vs_sceneflow_epe"] == pytest.approx(1.0)
     md = ablations.table_markdown(t, "configs/small.py", 480)
     assert ("| Large (H/4) | 3.10 | 31.0 | 1.00 | 31.0 | 0.20 / 0.00 | 5.90 / 8.00 | 2.03 | 1.30 |"
             in md)
