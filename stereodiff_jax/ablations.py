@@ -17,8 +17,10 @@ OUT/table_<name>.md (our EPE / 3-px error beside the paper's KITTI 2015 3-px err
 Scene Flow EPE) and OUT/table_<name>.png. "ours" is the model's output (the refined map;
 for refinement = "none", the initial map), pooled over pixels, averaged over seeds;
 "spread" is max - min over seeds; bad-3 is a fraction in the JSON, a percentage in the
-markdown. `kendall_tau` compares our ordering of the rows by
-held-out synthetic EPE with the paper's by Scene Flow EPE (tau-b; 1 = same order).
+markdown. "initial" is the same run's initial map and "gain" = initial - ours (the
+refinement's own effect, without the stereo part's run-to-run spread). `kendall_tau`
+compares our ordering of the rows by held-out EPE (and by gain) on each set with the
+paper's by Scene Flow EPE and KITTI 2015 3-px error (tau-b; 1 = same order).
 
 Paper numbers: Tables "Ablation results", "attention mechanisms", "refinement strategies"
 and "reverse diffusion steps" of the paper. Two of its rows are one run here: the SAP table's
