@@ -278,7 +278,8 @@ def table_markdown(t: dict, recipe: str, train_steps: int) -> str:
         cells = [r["name"]]
         for d in ds:
             cells += [_f(r["ours"][d]["all_epe"]), _f(r["ours"][d]["all_bad_3px"], True)]
-        cells.append(" / ".join(_f(r["spread"][d]["all_epe"]) for d in ds))
+        cells.append(" / ".join(_f(r["spread"][d]["all_epe"]) for d in ds)
+                     if len(t["seeds"]) > 1 else "- (one seed)")
         cells.append(" / ".join(_f(r.get("gain", {}).get(d, {}).get("all_epe")) for d in ds))
         cells += [f"{r['paper']['kitti2015_3px']:.2f}", _f(r["paper"]["sceneflow_epe"])]
         lines.append("| " + " | ".join(cells) + " |")
