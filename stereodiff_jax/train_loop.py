@@ -238,8 +238,7 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, progress: bool = T
         if t_cfg.init_from:
             variables, saved = restore_variables(t_cfg.init_from)
             check_compatible(saved.to_dict(), config.to_dict(), t_cfg.init_from)
-            state = state.replace(params=jax.device_put(variables["params"], repl),
-                                  batch_stats=jax.device_put(variables["batch_stats"], repl))
+            state = step_lib.start_from(state, jax.device_put(dict(variables), repl))
             if is_main:
                 print(f"initialised from {t_cfg.init_from}", flush=True)
     # Only now that a resumed checkpoint or init_from was accepted: a refused restore leaves

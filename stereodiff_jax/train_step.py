@@ -198,6 +198,17 @@ def create_train_state(config: ml_collections.ConfigDict, key: jax.Array) -> Tra
     return state.replace(step=jnp.asarray(0, jnp.int32))
 
 
+def start_from(state: TrainState, variables: dict) -> TrainState:
+    """A fresh state with the previous stage's variables (`train.init_from`): parameters,
+    batch statistics and, when the run keeps an EMA, the EMA too. (The EMA left at the random
+    initialisation would weigh it into the weights evaluated after the first steps: 10 % after
+    step 1 with the warmed-up decay.) The optimiser state stays fresh."""
+    params = variables["params"]
+    ema = None if state.ema_params is None else jax.tree_util.tree_map(jnp.copy, params)
+    return state.replace(params=params, batch_stats=variables.get("batch_stats", {}),
+                         ema_params=ema)
+
+
 def normalize_images(x: jax.Array) -> jax.Array:
     """uint8 [0, 255] (or float in [0, 255]) -> float32 [-1, 1]."""
     return x.astype(jnp.float32) / 127.5 - 1.0

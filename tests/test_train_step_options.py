@@ -105,6 +105,34 @@ def test_trainable_refinement_holds_the_stereo_part_exactly(random_smoke_batch):
             assert moved == 0.0, name
 
 
+def test_init_from_starts_the_ema_at_the_loaded_weights(random_smoke_batch):
+    """train.init_from with an EMA: after a refinement-only step the EMA's stereo part is the
+    loaded stereo part (up to rounding; an EMA left at the random initialisation mixed 10 % of it in
+    after the first step)."""
+    c = load_config("configs/smoke.py")
+    c.train.trainable = "refinement"
+    c.train.ema_decay = 0.99
+    settings = step_lib.StepSettings.from_config(c)
+    state = step_lib.create_train_state(c, jax.random.PRNGKey(0))
+    loaded = init_model_variables(model_config(c), jax.random.PRNGKey(5), 64, 128)
+    state = step_lib.start_from(state, loaded)
+    for a, b in zip(jax.tree_util.tree_leaves(state.ema_params),
+                    jax.tree_util.tree_leaves(loaded["params"])):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    new, _ = jax.jit(lambda s, b: step_lib.train_step(s, b, jax.random.PRNGKey(1),
+                                                      settings=settings))(state,
+                                                                          random_smoke_batch())
+    assert int(new.step) == 1
+    for name, tree in new.ema_params.items():
+        if name in step_lib.REFINEMENT_MODULES:
+            continue
+        for a, b in zip(jax.tree_util.tree_leaves(tree),
+                        jax.tree_util.tree_leaves(loaded["params"][name])):
+            # d e + (1 - d) p with e = p: equal up to rounding
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-7,
+                                       err_msg=name)
+
+
 def test_warp_right_samples_linearly_and_the_condition_carries_the_photometric_error():
     from stereodiff_jax.models.regression import resize_map
     from stereodiff_jax.models.stereodiffuer import warp_right
