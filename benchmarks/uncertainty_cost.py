@@ -99,7 +99,15 @@ def main(argv=None) -> dict:
               "samples": kmax, "refined_epe": epe, "cost": cost,
               "device": str(jax.devices()[0].device_kind),
               "uncertainty": {m: {k: v for k, v in r.items() if not k.startswith("curve")}
-                              for m, r in summary["maps"].items()}}
+                              for m, r in summary["maps"].items()},
+              # How large each map is (its units: px, probability, px) on the valid pixels:
+              # a map can rank errors only if it varies.
+              "map_size": {m: {"mean": float(np.mean(v[valid])),
+                               "p99": float(np.percentile(v[valid], 99)),
+                               "max": float(np.max(v[valid]))} for m, v in maps.items()}}
+    for m, z in report["map_size"].items():
+        print(f"{m}: mean {z['mean']:.4g}, 99th percentile {z['p99']:.4g}, max {z['max']:.4g}",
+              flush=True)
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     with open(args.out + ".json", "w") as f:
         json.dump(report, f, indent=2)
