@@ -18,12 +18,12 @@ the training input y^[j]:
            first pass of the same (y, j) without gradient; in the sampler, E is the previous
            step's y0_hat.
 
-Each is scored on the held-out crops: 1 step (index 800) and 4 steps (800, 355, 88, 0) of the
-deterministic sampler from the "dini" start, and teacher-forced at each index (y^[j] noised
-from the ground truth: how much the U-Net reads the target out of y).
+Each is scored on the held-out crops: 1 step (index 800), 2 steps (800, 0) and 4 steps
+(800, 355, 88, 0) of the deterministic sampler from the "dini" start, and teacher-forced at
+each index (y^[j] noised from the ground truth: how much the U-Net reads the target out of y).
 
     python benchmarks/diffusion_probe.py --weights weights/small_synthetic \\
-        --modes target,initial,chain --out benchmarks/results/diffusion_probe_small
+        --modes target,initial --out benchmarks/results/diffusion_probe_small
 """
 
 from __future__ import annotations
