@@ -22,6 +22,9 @@ Each is scored on the held-out crops: 1 step (index 800), 2 steps (800, 0) and 4
 (800, 355, 88, 0) of the deterministic sampler from the "dini" start, and teacher-forced at
 each index (y^[j] noised from the ground truth: how much the U-Net reads the target out of y).
 
+`--extremes 0,1` runs each mode without and with the initial map's local extremes
+(`model.cond_dini_extremes`) in the condition.
+
     python benchmarks/diffusion_probe.py --weights weights/small_synthetic \\
         --modes target,initial --out benchmarks/results/diffusion_probe_small
 """
@@ -44,7 +47,7 @@ import optax  # noqa: E402
 
 from benchmarks.refiner_probe import add_probe_args, errors, probe_data, write_result  # noqa: E402
 from stereodiff_jax import schedule as sched_lib  # noqa: E402
-from stereodiff_jax.models.stereodiffuer import local_detail, warp_right  # noqa: E402
+from stereodiff_jax.models.stereodiffuer import local_detail, local_extremes, warp_right  # noqa: E402
 from stereodiff_jax.models.unet import ConditionalUNet  # noqa: E402
 from stereodiff_jax.sampler import reverse_sample  # noqa: E402
 
@@ -52,10 +55,15 @@ INDICES = (0, 88, 355, 800)
 MODES = ("target", "initial", "chain", "selfcond")
 
 
-def with_detail(d: dict, radii) -> jnp.ndarray:
-    c = jnp.asarray(d["cond"])
-    return jnp.concatenate([c[..., :-1], local_detail(jnp.asarray(d["dini"]), radii),
-                            c[..., -1:]], axis=-1)
+def with_detail(d: dict, cfg, extremes: bool = False) -> jnp.ndarray:
+    """The stored condition with the initial map's local detail (unless the weights' config
+    already has it) and, with `extremes`, its local extremes (`model.cond_dini_extremes`),
+    before norm(D_ini), the last channel."""
+    c, dini = jnp.asarray(d["cond"]), jnp.asarray(d["dini"])
+    extra = [] if cfg.cond_dini_detail else [local_detail(dini, cfg.detail_radii)]
+    if extremes and not cfg.cond_dini_extremes:
+        extra.append(local_extremes(dini, cfg.extreme_radii))
+    return jnp.concatenate([c[..., :-1]] + extra + [c[..., -1:]], axis=-1)
 
 
 def self_cond(c, right, left, est, D):
@@ -66,13 +74,13 @@ def self_cond(c, right, left, est, D):
     return jnp.concatenate([c[..., :-1], extra, c[..., -1:]], axis=-1)
 
 
-def probe(train, val, mode, cfg, *, steps, lr, batch, seed) -> dict:
+def probe(train, val, mode, cfg, *, steps, lr, batch, seed, extremes=False) -> dict:
     D = float(cfg.max_disp)
     norm = lambda d: 2.0 * d / D - 1.0  # noqa: E731
     denorm = lambda y: (y + 1.0) * D / 2.0  # noqa: E731
     sch = sched_lib.cosine_schedule(1000, 0.008)
-    c_tr, g_tr = with_detail(train, cfg.detail_radii), jnp.asarray(train["gt"])
-    c_va, g_va = with_detail(val, cfg.detail_radii), np.asarray(val["gt"])
+    c_tr, g_tr = with_detail(train, cfg, extremes), jnp.asarray(train["gt"])
+    c_va, g_va = with_detail(val, cfg, extremes), np.asarray(val["gt"])
     sc = mode == "selfcond"
     # Images for the self-conditioning warp (indexed with the conditions).
     im_tr = jnp.asarray(np.stack([train["left"], train["right"]], 1))
@@ -161,7 +169,7 @@ def probe(train, val, mode, cfg, *, steps, lr, batch, seed) -> dict:
             est = denorm(y0)
         return est
 
-    out = {"mode": mode, "train_seconds": seconds,
+    out = {"mode": mode, "extremes": bool(extremes), "train_seconds": seconds,
            "initial": errors(np.asarray(val["dini"]), g_va, D),
            "1_step": errors(np.asarray(sample(params, c_va, im_va, (800,))), g_va, D),
            "2_steps": errors(np.asarray(sample(params, c_va, im_va, (0, 800))), g_va, D),
@@ -181,6 +189,9 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--modes", default=",".join(MODES))
+    ap.add_argument("--extremes", default="0",
+                    help="comma-separated 0/1 per run: add the initial map's local extremes "
+                         "(model.cond_dini_extremes) to the condition; each mode runs for each")
     add_probe_args(ap, steps=400, batch=2)
     a = ap.parse_args(argv)
     modes = a.modes.split(",")
@@ -189,12 +200,13 @@ def main(argv=None):
         raise SystemExit(f"--modes: unknown {bad}; choose from {MODES}")
     cfg, train, val = probe_data(a)
     rows = []
-    for mode in modes:
-        r = probe(train, val, mode, cfg, steps=a.steps, lr=a.lr, batch=a.batch, seed=a.seed)
+    for mode, ex in [(m, e) for m in modes for e in a.extremes.split(",")]:
+        r = probe(train, val, mode, cfg, steps=a.steps, lr=a.lr, batch=a.batch, seed=a.seed,
+                  extremes=ex == "1")
         rows.append(r)
         fmt = lambda e: f"{e['all']:.3f} (edge {e['edge']:.3f}, non-edge {e['non_edge']:.3f})"  # noqa: E731
         tf = " ".join(f"{j}: {e['all']:.3f}" for j, e in r["teacher_forced"].items())
-        print(f"{mode:8s} initial {fmt(r['initial'])} | 1 step {fmt(r['1_step'])} | 2 steps "
+        print(f"{mode:8s}{' +ext' if ex == '1' else ''} initial {fmt(r['initial'])} | 1 step {fmt(r['1_step'])} | 2 steps "
               f"{fmt(r['2_steps'])} | 4 steps {fmt(r['4_steps'])} | teacher-forced {tf}  "
               f"({r['train_seconds']:.0f} s)",
               flush=True)

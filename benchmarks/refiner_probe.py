@@ -10,7 +10,10 @@ the identity).
 Input codes (letters, combined): c = C' (the layer-normalised cross-attention output),
 i = the left image, n = norm(D_ini) (the paper's condition is c + n), q = D_ini / 8 px,
 l = D_ini - box5(D_ini) in px, m = D_ini - box_{2r+1}(D_ini) in px for r = 1, 2, 4 (what
-`model.cond_dini_detail` adds), w = left - right(x - D_ini).
+`model.cond_dini_detail` adds), w = left - right(x - D_ini), x = the local extremes of D_ini
+in px, max_9x9(D_ini) - D_ini and D_ini - min_9x9(D_ini) (the two sides of a discontinuity
+that bilinear upsampling from H/4 turns into a ramp; `model.cond_dini_extremes`), X = the same
+at r = 2, 4, 8.
 
     python benchmarks/refiner_probe.py --weights weights/small_synthetic \\
         --inputs cin,cinq,cinl,cinm --out benchmarks/results/refiner_probe_small
@@ -39,6 +42,7 @@ from stereodiff_jax.data.synthetic import SyntheticStereo  # noqa: E402
 from stereodiff_jax.models.stereodiffuer import (  # noqa: E402
     StereoDiffuer,
     local_detail,
+    local_extremes,
     warp_right,
 )
 
@@ -91,6 +95,10 @@ def inputs(d: dict, code: str, cfg) -> jnp.ndarray:
         parts.append(local_detail(dini, (2,)))
     if "m" in code:
         parts.append(local_detail(dini, (1, 2, 4)))
+    if "x" in code:
+        parts.append(local_extremes(dini, (4,)))
+    if "X" in code:
+        parts.append(local_extremes(dini, (2, 4, 8)))
     if "w" in code:
         parts.append(jnp.asarray(d["left"]) - warp_right(jnp.asarray(d["right"]), dini))
     return jnp.concatenate(parts, axis=-1)
@@ -147,6 +155,18 @@ def probe(train: dict, val: dict, code: str, cfg, *, steps: int, lr: float, batc
     return out
 
 
+def upsampling_floor(data: dict, D: float) -> dict:
+    """Errors of the ground truth sampled at H/4 (every 4th pixel, phase 1) and upsampled back
+    bilinearly as the initial map is: what a perfect H/4 estimate would still lose, mostly at
+    depth edges, before any refinement."""
+    from stereodiff_jax.models.regression import upsample_disparity
+
+    gt = np.asarray(data["gt"])
+    H, W = gt.shape[1:]
+    up = np.asarray(upsample_disparity(jnp.asarray(gt[:, 1::4, 1::4] / 4.0), H, W))
+    return errors(up, gt, D)
+
+
 def add_probe_args(ap: argparse.ArgumentParser, steps: int, batch: int) -> None:
     """The arguments both probes take (data, budget, output)."""
     ap.add_argument("--weights", default="weights/small_synthetic")
@@ -186,6 +206,9 @@ def main(argv=None):
     add_probe_args(ap, steps=600, batch=4)
     a = ap.parse_args(argv)
     cfg, train, val = probe_data(a)
+    floor = upsampling_floor(val, float(cfg.max_disp))
+    print(f"ground truth through H/4 and bilinear upsampling (held out): EPE {floor['all']:.3f}, "
+          f"edge {floor['edge']:.3f}, non-edge {floor['non_edge']:.3f}", flush=True)
     rows = []
     for code in a.inputs.split(","):
         r = probe(train, val, code, cfg, steps=a.steps, lr=a.lr, batch=a.batch, seed=a.seed)
@@ -196,7 +219,7 @@ def main(argv=None):
               f"{h['refined']['edge']:.3f}, non-edge {h['initial']['non_edge']:.3f} -> "
               f"{h['refined']['non_edge']:.3f} | train {t['initial']['all']:.3f} -> "
               f"{t['refined']['all']:.3f}  ({r['train_seconds']:.0f} s)", flush=True)
-    write_result(a, rows, crop=CROP)
+    write_result(a, rows, crop=CROP, upsampling_floor=floor)
 
 if __name__ == "__main__":
     main()

@@ -44,6 +44,9 @@ def get_config() -> ml_collections.ConfigDict:
     m.cond_warp = False  # ours: add left - right(x - D_ini), the initial map's photometric error
     m.cond_dini_detail = False  # ours: add D_ini - box(D_ini) in px at m.detail_radii (issue 7)
     m.detail_radii = (1, 2, 4)
+    # ours: add max_9x9(D_ini) - D_ini and D_ini - min_9x9(D_ini) in px (issue 7)
+    m.cond_dini_extremes = False
+    m.extreme_radii = (4,)
     m.condition = "dini_and_cprime"  # or "dini_only": no SAP / C' ("diffusion without SAP")
     m.refinement = "diffusion"  # or "none" / "cnn" / "convgru" (Table "refinement strategies")
     m.norm = "batch"  # stereo-part normalisation: "batch" (GwcNet, paper) or "group" (tiny batches)
@@ -100,6 +103,11 @@ def get_config() -> ml_collections.ConfigDict:
     t.log_every_steps = 50
     t.eval_every_steps = 5000
     t.init_from = ""  # checkpoint folder of the previous stage (params + batch_stats only)
+    # Top-level modules that keep their fresh initialisation under init_from, e.g. ("unet",):
+    # a new refinement trained on a trained stereo part. The model fields that shape only the
+    # refinement and its extra condition channels (checkpoint.REFINEMENT_FIELDS) may then
+    # differ from the checkpoint's.
+    t.init_fresh = ()
     t.trainable = "all"  # "refinement": update SAP, attention and U-Net only (stereo part held)
 
     da = c.data = ml_collections.ConfigDict()

@@ -29,6 +29,16 @@ RUNTIME_FIELDS = {("model", "conv3d_impl"), ("model", "remat"), ("diffusion", "n
                   ("diffusion", "single_step")}
 
 
+# Model fields that shape only the refinement (the U-Net / refiner) and the condition's extra
+# channels, not the stereo part, SAP or the cross-attention: they may differ from an
+# init_from checkpoint's when the refinement starts fresh (train.init_fresh).
+REFINEMENT_FIELDS = frozenset({
+    "refinement", "unet_base", "unet_mults", "unet_res_blocks", "unet_groups", "time_dim",
+    "time_hidden", "residual_y0", "target", "residual_scale", "cond_image", "cond_warp",
+    "cond_dini_detail", "detail_radii", "cond_dini_extremes", "extreme_radii",
+})
+
+
 class ConfigMismatchError(ValueError):
     """The checkpoint was written with another architecture or schedule."""
 
@@ -65,8 +75,10 @@ def _normalise(v):
     return json.loads(json.dumps(v, default=list))
 
 
-def config_differences(saved: dict, current: dict) -> list[str]:
-    """'section.field: saved != current' for every architecture/schedule difference."""
+def config_differences(saved: dict, current: dict, ignore_model: frozenset = frozenset()
+                       ) -> list[str]:
+    """'section.field: saved != current' for every architecture/schedule difference (model
+    fields in `ignore_model` excepted)."""
     import dataclasses
 
     from stereodiff_jax.models.stereodiffuer import ModelConfig
@@ -78,7 +90,7 @@ def config_differences(saved: dict, current: dict) -> list[str]:
     for sec in COMPATIBILITY_SECTIONS:
         a, b = _normalise(saved.get(sec, {})), _normalise(current.get(sec, {}))
         for k in sorted(set(a) | set(b)):
-            if (sec, k) in RUNTIME_FIELDS:
+            if (sec, k) in RUNTIME_FIELDS or (sec == "model" and k in ignore_model):
                 continue
             if k in defaults.get(sec, {}):
                 a.setdefault(k, defaults[sec][k])
@@ -89,8 +101,9 @@ def config_differences(saved: dict, current: dict) -> list[str]:
     return diffs
 
 
-def check_compatible(saved: dict, current: dict, where: str) -> None:
-    diffs = config_differences(saved, current)
+def check_compatible(saved: dict, current: dict, where: str,
+                     ignore_model: frozenset = frozenset()) -> None:
+    diffs = config_differences(saved, current, ignore_model)
     if diffs:
         raise ConfigMismatchError(
             f"checkpoint {where} was written with a different configuration:\n  "

@@ -37,6 +37,7 @@ from jax.sharding import PartitionSpec as P
 
 from stereodiff_jax import train_step as step_lib
 from stereodiff_jax.checkpoint import (
+    REFINEMENT_FIELDS,
     Checkpointer,
     CheckpointSaveError,
     check_compatible,
@@ -236,11 +237,15 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, progress: bool = T
         start = 0
         state = jax.device_put(step_lib.create_train_state(config, init_key), repl)
         if t_cfg.init_from:
+            fresh = tuple(str(k) for k in t_cfg.get("init_fresh", ()))
             variables, saved = restore_variables(t_cfg.init_from)
-            check_compatible(saved.to_dict(), config.to_dict(), t_cfg.init_from)
-            state = step_lib.start_from(state, jax.device_put(dict(variables), repl))
+            refines_fresh = any(k in step_lib.REFINEMENT_OPERATORS for k in fresh)
+            check_compatible(saved.to_dict(), config.to_dict(), t_cfg.init_from,
+                             REFINEMENT_FIELDS if refines_fresh else frozenset())
+            state = step_lib.start_from(state, jax.device_put(dict(variables), repl), fresh)
             if is_main:
-                print(f"initialised from {t_cfg.init_from}", flush=True)
+                kept = f" ({', '.join(fresh)} freshly initialised)" if fresh else ""
+                print(f"initialised from {t_cfg.init_from}{kept}", flush=True)
     # Only now that a resumed checkpoint or init_from was accepted: a refused restore leaves
     # the workdir's config.json as the run that wrote it left it.
     _write_config(workdir, config, is_main)

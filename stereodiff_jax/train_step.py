@@ -128,9 +128,12 @@ LOSSES = ("mse", "smooth_l1")
 # space, norm(D_ini) without gradient; the U-Net still predicts y0).
 NOISED = ("target", "initial")
 TRAINABLE = ("all", "refinement")
-# What train.trainable = "refinement" updates: SAP, the cross-attention, the condition's norm
-# and the U-Net; the stereo part (features, the three regularisers) is held fixed.
-REFINEMENT_MODULES = ("sap", "cross_attention", "cond_norm", "unet")
+# The refinement operators' modules: the diffusion U-Net, or the CNN / ConvGRU refiner.
+REFINEMENT_OPERATORS = ("unet", "refiner")
+# What train.trainable = "refinement" updates: SAP (or the attention module in its place), the
+# cross-attention, the condition's norm and the refinement operator; the stereo part
+# (features, the regularisers) is held fixed.
+REFINEMENT_MODULES = ("sap", "attention", "cross_attention", "cond_norm") + REFINEMENT_OPERATORS
 
 
 def _check_trainable(value: str) -> str:
@@ -147,6 +150,8 @@ def _hold_fixed(params, trainable: str):
         return params
     return {k: (v if k in REFINEMENT_MODULES else jax.tree_util.tree_map(jax.lax.stop_gradient, v))
             for k, v in params.items()}
+
+
 LR_SCHEDULES = ("piecewise", "cosine")
 
 
@@ -198,15 +203,45 @@ def create_train_state(config: ml_collections.ConfigDict, key: jax.Array) -> Tra
     return state.replace(step=jnp.asarray(0, jnp.int32))
 
 
-def start_from(state: TrainState, variables: dict) -> TrainState:
+def start_from(state: TrainState, variables: dict, fresh: tuple = ()) -> TrainState:
     """A fresh state with the previous stage's variables (`train.init_from`): parameters,
     batch statistics and, when the run keeps an EMA, the EMA too. (The EMA left at the random
     initialisation would weigh it into the weights evaluated after the first steps: 10 % after
-    step 1 with the warmed-up decay.) The optimiser state stays fresh."""
+    step 1 with the warmed-up decay.) The optimiser state stays fresh.
+
+    Top-level modules named in `fresh` (`train.init_fresh`, e.g. ("unet",)) keep the state's
+    own initialisation; every other module is taken from `variables`, whose shapes must match.
+    """
+    fresh = tuple(fresh)
+    unknown = [k for k in fresh if k not in state.params]
+    if unknown:
+        raise ValueError(f"train.init_fresh names {unknown}, not top-level modules of this "
+                         f"model ({sorted(state.params)})")
+
+    def merged(mine, loaded, what):
+        out = {}
+        for k, v in mine.items():
+            if k in fresh:
+                out[k] = v
+                continue
+            if k not in loaded:
+                raise ValueError(f"init_from: the checkpoint has no {what} for module {k!r}")
+            got = jax.tree_util.tree_map(jnp.shape, loaded[k])
+            want = jax.tree_util.tree_map(jnp.shape, v)
+            if got != want:
+                raise ValueError(f"init_from: module {k!r} has other {what} shapes in the "
+                                 f"checkpoint than in this model; name it in "
+                                 f"train.init_fresh to start it fresh")
+            out[k] = loaded[k]
+        return out
+
     params = variables["params"]
+    stats = variables.get("batch_stats", {})
+    if fresh:
+        params = merged(dict(state.params), params, "parameter")
+        stats = merged(dict(state.batch_stats), stats, "batch statistics")
     ema = None if state.ema_params is None else jax.tree_util.tree_map(jnp.copy, params)
-    return state.replace(params=params, batch_stats=variables.get("batch_stats", {}),
-                         ema_params=ema)
+    return state.replace(params=params, batch_stats=stats, ema_params=ema)
 
 
 def normalize_images(x: jax.Array) -> jax.Array:

@@ -81,6 +81,7 @@ def test_outputs_have_one_structure_and_the_documented_shapes(config):
     assert [c.shape for c in ev.confidence] == [(2, 4, 8), (2, 8, 16), (2, 16, 32)]
     assert ev.condition.shape == (3, 2, H, W, cfg.cond_channels + 3 * cfg.cond_image
                                   + len(cfg.detail_radii) * cfg.cond_dini_detail
+                                  + 2 * len(cfg.extreme_radii) * cfg.cond_dini_extremes
                                   + 3 * cfg.cond_warp + 1)
     assert ev.saliency.shape == (2, H // 4, W // 4, cfg.channels[3])
     with pytest.raises(ValueError, match="multiple of 64"):

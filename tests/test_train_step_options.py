@@ -83,8 +83,14 @@ def test_residual_target_round_trip_and_clip():
     np.testing.assert_allclose(disparity_from_target(cfg2, 2 * gt / 64 - 1, dini), gt, rtol=1e-6)
 
 
-def test_trainable_refinement_holds_the_stereo_part_exactly(random_smoke_batch):
+@pytest.mark.parametrize("refinement,attention", [("diffusion", "sap"), ("cnn", "se")])
+def test_trainable_refinement_holds_the_stereo_part_exactly(refinement, attention,
+                                                             random_smoke_batch):
+    # ("cnn", "se"): the refiner and an attention module in SAP's place train too (they were
+    # held fixed by omission from REFINEMENT_MODULES before)
     c = load_config("configs/smoke.py")
+    c.model.refinement = refinement
+    c.model.attention = attention
     c.train.trainable = "refinement"
     c.train.warmup_steps = 0
     settings = step_lib.StepSettings.from_config(c)
@@ -96,13 +102,16 @@ def test_trainable_refinement_holds_the_stereo_part_exactly(random_smoke_batch):
     # two steps: the first moves only the U-Net's zero-initialised last conv, which then
     # passes gradients to everything before it
     new, _ = step(*step(state, batch)[:1], batch)
-    for name, tree in new.params.items():
-        moved = max(float(np.abs(np.asarray(a) - b).max()) for a, b in zip(
-            jax.tree_util.tree_leaves(tree), jax.tree_util.tree_leaves(before[name])))
+    moved = {name: max(float(np.abs(np.asarray(a) - b).max()) for a, b in zip(
+        jax.tree_util.tree_leaves(tree), jax.tree_util.tree_leaves(before[name])))
+        for name, tree in new.params.items()}
+    assert moved["refiner" if refinement == "cnn" else "unet"] > 0, moved
+    assert moved["attention" if attention == "se" else "sap"] > 0, moved
+    for name, m in moved.items():
         if name in step_lib.REFINEMENT_MODULES:
-            assert moved > 0, name
+            assert m > 0, name
         else:
-            assert moved == 0.0, name
+            assert m == 0.0, name
 
 
 def test_init_from_starts_the_ema_at_the_loaded_weights(random_smoke_batch):
@@ -131,6 +140,49 @@ def test_init_from_starts_the_ema_at_the_loaded_weights(random_smoke_batch):
             # d e + (1 - d) p with e = p: equal up to rounding
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-7,
                                        err_msg=name)
+
+
+def test_init_fresh_keeps_a_new_refinement_and_loads_the_rest(random_smoke_batch):
+    """train.init_fresh = ("unet",): a U-Net with more condition channels (the extremes) starts
+    fresh on a loaded stereo part; the config check lets only refinement fields differ."""
+    from stereodiff_jax.checkpoint import (REFINEMENT_FIELDS, ConfigMismatchError,
+                                           check_compatible)
+
+    old = load_config("configs/smoke.py")
+    new = load_config("configs/smoke.py")
+    new.model.cond_dini_extremes = True
+    new.train.ema_decay = 0.99
+    new.train.warmup_steps = 0  # (a warm-up's first learning rate is 0)
+    with pytest.raises(ConfigMismatchError, match="cond_dini_extremes"):
+        check_compatible(old.to_dict(), new.to_dict(), "ckpt")
+    check_compatible(old.to_dict(), new.to_dict(), "ckpt", REFINEMENT_FIELDS)
+    other = load_config("configs/smoke.py")
+    other.model.gamma_channels = 2 * other.model.gamma_channels
+    with pytest.raises(ConfigMismatchError, match="gamma_channels"):
+        check_compatible(old.to_dict(), other.to_dict(), "ckpt", REFINEMENT_FIELDS)
+
+    loaded = init_model_variables(model_config(old), jax.random.PRNGKey(5), 64, 128)
+    state = step_lib.create_train_state(new, jax.random.PRNGKey(0))
+    with pytest.raises(ValueError, match="module 'unet' has other parameter shapes"):
+        step_lib.start_from(state, loaded, fresh=("sap",))
+    with pytest.raises(ValueError, match="not top-level modules"):
+        step_lib.start_from(state, loaded, fresh=("decoder",))
+    got = step_lib.start_from(state, loaded, fresh=("unet",))
+    for name in got.params:
+        want = state.params[name] if name == "unet" else loaded["params"][name]
+        for tree in (got.params[name], got.ema_params[name]):
+            for a, b in zip(jax.tree_util.tree_leaves(tree), jax.tree_util.tree_leaves(want)):
+                np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=name)
+    # the merged state trains: one refinement-only step moves the U-Net and nothing else
+    new.train.trainable = "refinement"
+    settings = step_lib.StepSettings.from_config(new)
+    after, _ = jax.jit(lambda s, b: step_lib.train_step(s, b, jax.random.PRNGKey(1),
+                                                        settings=settings))(
+        got, random_smoke_batch())
+    moved = {k: max(float(np.abs(np.asarray(a) - np.asarray(b)).max()) for a, b in zip(
+        jax.tree_util.tree_leaves(after.params[k]), jax.tree_util.tree_leaves(got.params[k])))
+        for k in got.params}
+    assert moved["unet"] > 0 and moved["features"] == 0.0, moved
 
 
 def test_warp_right_samples_linearly_and_the_condition_carries_the_photometric_error():
@@ -183,6 +235,45 @@ def test_local_detail_matches_numpy_and_the_condition_carries_it_in_pixels():
     assert out.condition.shape[-1] == cc + nd + 3 + 1
     np.testing.assert_allclose(out.condition[-1, ..., cc:cc + nd],
                                local_detail(out.disp_init[-1], cfg.detail_radii), atol=1e-4)
+
+
+def test_local_extremes_match_numpy_and_the_condition_carries_them_after_the_detail():
+    from stereodiff_jax.models.stereodiffuer import local_detail, local_extremes
+
+    d = np.random.default_rng(1).normal(size=(2, 9, 11)).astype(np.float32) * 5
+    got = np.asarray(local_extremes(jnp.asarray(d), (1, 3)))
+    assert got.shape == (2, 9, 11, 4)
+    for i, r in enumerate((1, 3)):
+        p = np.pad(d, ((0, 0), (r, r), (r, r)), mode="edge")
+        win = np.stack([p[:, a:a + 9, b:b + 11] for a in range(2 * r + 1)
+                        for b in range(2 * r + 1)])
+        np.testing.assert_allclose(got[..., 2 * i], win.max(0) - d, atol=1e-5)
+        np.testing.assert_allclose(got[..., 2 * i + 1], d - win.min(0), atol=1e-5)
+    # a bilinear ramp 10 -> 30 px between columns 3 and 7: on the ramp the two channels sum
+    # to at most the step (20 px); at its top one is 0 and the other holds the whole step;
+    # beyond r = 4 columns from the ramp both are 0
+    ramp = np.interp(np.arange(16), [3, 7], [10.0, 30.0]).astype(np.float32)
+    ex = np.asarray(local_extremes(jnp.asarray(np.tile(ramp, (1, 5, 1))), (4,)))[0, 2]
+    np.testing.assert_allclose(ex[5], [10.0, 10.0])
+    np.testing.assert_allclose(ex[:, 0] + ex[:, 1] <= 20.0 + 1e-5, True)
+    np.testing.assert_allclose(ex[7], [0.0, 20.0])
+    np.testing.assert_allclose(ex[12], [0.0, 0.0])
+
+    c = load_config("configs/smoke.py")
+    c.model.cond_dini_detail = True
+    c.model.cond_dini_extremes = True
+    c.model.extreme_radii = (2, 4)
+    cfg = model_config(c)
+    v = init_model_variables(cfg, jax.random.PRNGKey(0), 64, 128)
+    left = jax.random.uniform(jax.random.PRNGKey(2), (1, 64, 128, 3), minval=-1, maxval=1)
+    out = StereoDiffuer(cfg).apply(v, left, jnp.roll(left, -3, axis=2))
+    cc = cfg.cond_channels + 3 * cfg.cond_image
+    nd = len(cfg.detail_radii)
+    assert out.condition.shape[-1] == cc + nd + 4 + 1
+    np.testing.assert_allclose(out.condition[-1, ..., cc:cc + nd],
+                               local_detail(out.disp_init[-1], cfg.detail_radii), atol=1e-4)
+    np.testing.assert_allclose(out.condition[-1, ..., cc + nd:cc + nd + 4],
+                               local_extremes(out.disp_init[-1], (2, 4)), atol=1e-4)
 
 
 @pytest.mark.parametrize("noised", ["target", "initial"])

@@ -84,6 +84,16 @@ class ModelConfig:
     # benchmarks/refiner_probe.py).
     cond_dini_detail: bool = False
     detail_radii: tuple = (1, 2, 4)
+    # Ours, off in the paper's config (issue 7): the initial map's local extremes in pixels,
+    # max_{(2r+1)^2}(D_ini) - D_ini and D_ini - min_{(2r+1)^2}(D_ini) for r in
+    # `extreme_radii`, two channels each. Bilinear upsampling from H/4 turns a depth edge into
+    # a ramp some 4 px wide, which alone costs 6.3 px of edge EPE on held-out crops (ground
+    # truth subsampled x4 and upsampled back); the extremes hand the refiner both sides of the
+    # step, so it only has to choose between them along the image edge. Frozen-stereo probe
+    # (benchmarks/refiner_probe.py, CNN refiner, 600 steps): edge EPE 8.566 -> 8.509 px
+    # without them, -> 8.211 with them (non-edge 1.023 -> 0.912 / 0.848).
+    cond_dini_extremes: bool = False
+    extreme_radii: tuple = (4,)
     # The diffusion condition (issue 8, the paper's "diffusion without SAP" row):
     # "dini_and_cprime" (the paper: C' and norm(D_ini)) or "dini_only" (no SAP, no
     # cross-attention: the U-Net sees norm(D_ini), and the image with cond_image).
@@ -176,7 +186,8 @@ class StereoOutputs:
 
     disp_init: jax.Array  # [K, B, H, W] initial disparities (K = model.scales), px, k=0 coarsest
     confidence: tuple  # K arrays [B, H/2^(s+1), W/2^(s+1)]: peak probability per scale
-    condition: jax.Array  # [K, B, H/r, W/r, Cc]: Cat(C'^k, [left], [detail], [warp], norm(D_ini^k))
+    condition: jax.Array  # [K, B, H/r, W/r, Cc]: Cat(C'^k, [left], [detail], [extremes], [warp],
+    # norm(D_ini^k))
     saliency: Optional[jax.Array]  # [B, H/4, W/4, sap_channels]: the SAP map S of the left
     # image (None with condition="dini_only")
 
@@ -271,6 +282,9 @@ class StereoDiffuer(nn.Module):
         if c.cond_dini_detail:
             d_px = resize_map(dini.reshape(K * B, H, W), hr, wr)
             parts.append(local_detail(d_px, c.detail_radii).reshape(K, B, hr, wr, -1))
+        if c.cond_dini_extremes:
+            d_px = resize_map(dini.reshape(K * B, H, W), hr, wr)
+            parts.append(local_extremes(d_px, c.extreme_radii).reshape(K, B, hr, wr, -1))
         if c.cond_warp:
             lr_ = resize_map(left.astype(jnp.float32), hr, wr)
             rr_ = resize_map(right.astype(jnp.float32), hr, wr)
@@ -327,6 +341,20 @@ def local_detail(d: jax.Array, radii: tuple) -> jax.Array:
         p = jnp.pad(d, ((0, 0), (r, r), (r, r)), mode="edge")
         box = jax.lax.reduce_window(p, 0.0, jax.lax.add, (1, k, k), (1, 1, 1), "VALID")
         outs.append(d - box / (k * k))
+    return jnp.stack(outs, axis=-1)
+
+
+def local_extremes(d: jax.Array, radii: tuple) -> jax.Array:
+    """d [N, h, w] -> [N, h, w, 2 len(radii)]: for each r, the maximum of d over the
+    (2r + 1)^2 window centred on each pixel minus d, then d minus the window's minimum (both
+    >= 0; edge-replicated borders)."""
+    outs = []
+    for r in radii:
+        k = 2 * int(r) + 1
+        p = jnp.pad(d, ((0, 0), (r, r), (r, r)), mode="edge")
+        hi = jax.lax.reduce_window(p, -jnp.inf, jax.lax.max, (1, k, k), (1, 1, 1), "VALID")
+        lo = jax.lax.reduce_window(p, jnp.inf, jax.lax.min, (1, k, k), (1, 1, 1), "VALID")
+        outs += [hi - d, d - lo]
     return jnp.stack(outs, axis=-1)
 
 
