@@ -108,6 +108,10 @@ def get_config() -> ml_collections.ConfigDict:
     # refinement and its extra condition channels (checkpoint.REFINEMENT_FIELDS) may then
     # differ from the checkpoint's.
     t.init_fresh = ()
+    # Ours (issue 7), 0 in the paper's recipe: after the joint num_steps, train a fresh
+    # refinement operator for this many steps on the held stereo part
+    # (train_loop.stage_configs: stage 1 in <workdir>/stage1, stage 2 in <workdir>).
+    t.refine_stage_steps = 0
     t.trainable = "all"  # "refinement": update SAP, attention and U-Net only (stereo part held)
 
     da = c.data = ml_collections.ConfigDict()

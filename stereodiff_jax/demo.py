@@ -25,6 +25,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--out", default="runs/demo", help="run and report folder")
     ap.add_argument("--config", default=os.path.join(_REPO, "configs", "small.py"))
     ap.add_argument("--train_steps", type=int, default=None, help="override the step budget")
+    ap.add_argument("--refine_stage_steps", type=int, default=None,
+                    help="override train.refine_stage_steps (0: one joint stage)")
     ap.add_argument("--eval_pairs", type=int, default=8, help="held-out synthetic pairs")
     ap.add_argument("--steps", type=int, default=None, help="reverse diffusion steps")
     args = ap.parse_args(argv)
@@ -39,14 +41,16 @@ def main(argv=None) -> dict:
     from stereodiff_jax.data.datasets import BundledMiddlebury
     from stereodiff_jax.data.synthetic import SyntheticStereo
     from stereodiff_jax.data.synthetic_planes import PlanesStereo
-    from stereodiff_jax.train_loop import train
+    from stereodiff_jax.train_loop import train_stages
 
     config = load_config(args.config)
     if args.train_steps is not None:
         config.train.num_steps = args.train_steps
+    if args.refine_stage_steps is not None:
+        config.train.refine_stage_steps = args.refine_stage_steps
     os.makedirs(args.out, exist_ok=True)
     t0 = time.perf_counter()
-    result = train(config, args.out)
+    result = train_stages(config, args.out)
     train_s = time.perf_counter() - t0
     from stereodiff_jax.train_step import inference_variables
 
@@ -80,7 +84,12 @@ def main(argv=None) -> dict:
     full = {name: dict(evaluation.headline(r), details=r) for name, r in reports.items()}
     full["synthetic_heldout"]["refined_epe_by_steps"] = steps_cmp
     full["synthetic_heldout"]["diagnostics"] = diag
+    n2 = int(config.train.get("refine_stage_steps", 0))
+    steps_text = (f"{result.step} training steps" if not n2 else
+                  f"{int(config.train.num_steps)} joint training steps, then {result.step} "
+                  f"steps of a fresh refinement on the held stereo part,")
     full["run"] = {"config": os.path.relpath(args.config, _REPO), "train_steps": result.step,
+                   "refine_stage_steps": n2,
                    "train_seconds_this_call": train_s, "eval_seconds": eval_s,
                    "device": str(jax.devices()[0].device_kind),
                    "checkpoints": os.path.join(args.out, "checkpoints")}
@@ -88,7 +97,7 @@ def main(argv=None) -> dict:
         json.dump(full, f, indent=2)
 
     md = ["# stereodiff-jax demo report", "",
-          f"Config `{full['run']['config']}`, {result.step} training steps on procedural "
+          f"Config `{full['run']['config']}`, {steps_text} on procedural "
           f"synthetic pairs ({config.train.batch_size} x {config.train.crop_size[0]} x "
           f"{config.train.crop_size[1]} crops), {config.diffusion.num_steps} reverse steps. "
           f"Training took {train_s:.0f} s in this call, evaluation {eval_s:.0f} s "

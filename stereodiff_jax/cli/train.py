@@ -73,9 +73,9 @@ def main(argv):
             kw = dict(coordinator_address=FLAGS.coordinator, num_processes=FLAGS.num_processes,
                       process_id=FLAGS.process_id)
         jax.distributed.initialize(**kw)
-    from stereodiff_jax.train_loop import train
+    from stereodiff_jax.train_loop import train_stages
 
-    result = train(FLAGS.config, FLAGS.workdir)
+    result = train_stages(FLAGS.config, FLAGS.workdir)
     if jax.process_index() == 0:
         print(f"finished at step {result.step}; checkpoints in {FLAGS.workdir}/checkpoints")
 
