@@ -232,6 +232,11 @@ def train_stages(config: ml_collections.ConfigDict, workdir: str, **kw) -> RunRe
     """`train` over `stage_configs(config, workdir)`; returns the last stage's result. Each
     stage resumes (or, when finished, skips) on its own, so a killed run continues."""
     stages = stage_configs(config, workdir)
+    if (len(stages) > 1 and os.path.isdir(os.path.join(workdir, "checkpoints"))
+            and not os.path.isdir(stages[0][1])):
+        raise ValueError(f"{workdir} holds a one-stage run's checkpoints and no {STAGE1_DIR}/: "
+                         f"train.refine_stage_steps would resume them as stage 2; use a new "
+                         f"--workdir")
     result = None
     for i, (cfg, wd) in enumerate(stages):
         if len(stages) > 1 and jax.process_index() == 0:

@@ -38,6 +38,9 @@ def test_stage_configs_split_the_run_and_refuse_what_cannot_be_split(tmp_path):
     with pytest.raises(ValueError, match="cannot be combined with train.init_from"):
         stage_configs(c, str(tmp_path))
     c.train.init_from = ""
+    os.makedirs(tmp_path / "checkpoints")  # a one-stage run's folder is not taken for stage 2
+    with pytest.raises(ValueError, match="holds a one-stage run's checkpoints"):
+        train_stages(c, str(tmp_path), progress=False)
     c.train.refine_stage_steps = -1
     with pytest.raises(ValueError, match=">= 0"):
         stage_configs(c, str(tmp_path))
