@@ -193,18 +193,32 @@ def test_warp_right_samples_linearly_and_the_condition_carries_the_photometric_e
     # x - 2.5: column 5 reads 2.5; columns left of 2.5 read column 0 (clamped)
     np.testing.assert_allclose(warp_right(r, jnp.full((1, 2, 10), 2.5))[0, 0, :, 0],
                                [0, 0, 0, 0.5, 1.5, 2.5, 3.5, 4.5, 5.5, 6.5])
-    c = load_config("configs/smoke.py")
-    c.model.cond_warp = True
-    cfg = model_config(c)
-    v = init_model_variables(cfg, jax.random.PRNGKey(0), 64, 128)
-    left = jax.random.uniform(jax.random.PRNGKey(2), (1, 64, 128, 3), minval=-1, maxval=1)
+    cfg, left, out = _smoke_condition(cond_warp=True)
     right = jnp.roll(left, -3, axis=2)
-    out = StereoDiffuer(cfg).apply(v, left, right)
     cc = cfg.cond_channels + 3 * cfg.cond_image + len(cfg.detail_radii) * cfg.cond_dini_detail
     assert out.condition.shape[-1] == cc + 3 + 1
     expect = left - warp_right(right, out.disp_init[-1])
     np.testing.assert_allclose(out.condition[-1, ..., cc:cc + 3], resize_map(expect, 64, 128),
                                atol=1e-5)
+
+
+def _numpy_windows(d, r):
+    """[(2r + 1)^2, N, h, w]: every shift of the edge-padded d inside the window."""
+    h, w = d.shape[1:]
+    p = np.pad(d, ((0, 0), (r, r), (r, r)), mode="edge")
+    return np.stack([p[:, a:a + h, b:b + w] for a in range(2 * r + 1) for b in range(2 * r + 1)])
+
+
+def _smoke_condition(**model_fields):
+    """(model config, outputs) of the smoke config with `model_fields` set, on a random left
+    image and its copy shifted by 3 px."""
+    c = load_config("configs/smoke.py")
+    for k, v in model_fields.items():
+        setattr(c.model, k, v)
+    cfg = model_config(c)
+    v = init_model_variables(cfg, jax.random.PRNGKey(0), 64, 128)
+    left = jax.random.uniform(jax.random.PRNGKey(2), (1, 64, 128, 3), minval=-1, maxval=1)
+    return cfg, left, StereoDiffuer(cfg).apply(v, left, jnp.roll(left, -3, axis=2))
 
 
 def test_local_detail_matches_numpy_and_the_condition_carries_it_in_pixels():
@@ -214,22 +228,13 @@ def test_local_detail_matches_numpy_and_the_condition_carries_it_in_pixels():
     got = np.asarray(local_detail(jnp.asarray(d), (1, 2)))
     assert got.shape == (2, 9, 11, 2)
     for i, r in enumerate((1, 2)):
-        p = np.pad(d, ((0, 0), (r, r), (r, r)), mode="edge")
-        box = np.mean([p[:, a:a + 9, b:b + 11] for a in range(2 * r + 1)
-                       for b in range(2 * r + 1)], axis=0)
-        np.testing.assert_allclose(got[..., i], d - box, atol=1e-5)
+        np.testing.assert_allclose(got[..., i], d - _numpy_windows(d, r).mean(0), atol=1e-5)
     # a 9 px spike on a flat map: the r = 1 channel holds 9 - 1 = 8 px at the spike
     spike = np.zeros((1, 5, 5), np.float32)
     spike[0, 2, 2] = 9.0
     assert float(local_detail(jnp.asarray(spike), (1,))[0, 2, 2, 0]) == pytest.approx(8.0)
 
-    c = load_config("configs/smoke.py")
-    c.model.cond_dini_detail = True
-    c.model.cond_warp = True
-    cfg = model_config(c)
-    v = init_model_variables(cfg, jax.random.PRNGKey(0), 64, 128)
-    left = jax.random.uniform(jax.random.PRNGKey(2), (1, 64, 128, 3), minval=-1, maxval=1)
-    out = StereoDiffuer(cfg).apply(v, left, jnp.roll(left, -3, axis=2))
+    cfg, _, out = _smoke_condition(cond_dini_detail=True, cond_warp=True)
     cc = cfg.cond_channels + 3 * cfg.cond_image
     nd = len(cfg.detail_radii)
     assert out.condition.shape[-1] == cc + nd + 3 + 1
@@ -244,9 +249,7 @@ def test_local_extremes_match_numpy_and_the_condition_carries_them_after_the_det
     got = np.asarray(local_extremes(jnp.asarray(d), (1, 3)))
     assert got.shape == (2, 9, 11, 4)
     for i, r in enumerate((1, 3)):
-        p = np.pad(d, ((0, 0), (r, r), (r, r)), mode="edge")
-        win = np.stack([p[:, a:a + 9, b:b + 11] for a in range(2 * r + 1)
-                        for b in range(2 * r + 1)])
+        win = _numpy_windows(d, r)
         np.testing.assert_allclose(got[..., 2 * i], win.max(0) - d, atol=1e-5)
         np.testing.assert_allclose(got[..., 2 * i + 1], d - win.min(0), atol=1e-5)
     # a bilinear ramp 10 -> 30 px between columns 3 and 7: on the ramp the two channels sum
@@ -259,14 +262,8 @@ def test_local_extremes_match_numpy_and_the_condition_carries_them_after_the_det
     np.testing.assert_allclose(ex[7], [0.0, 20.0])
     np.testing.assert_allclose(ex[12], [0.0, 0.0])
 
-    c = load_config("configs/smoke.py")
-    c.model.cond_dini_detail = True
-    c.model.cond_dini_extremes = True
-    c.model.extreme_radii = (2, 4)
-    cfg = model_config(c)
-    v = init_model_variables(cfg, jax.random.PRNGKey(0), 64, 128)
-    left = jax.random.uniform(jax.random.PRNGKey(2), (1, 64, 128, 3), minval=-1, maxval=1)
-    out = StereoDiffuer(cfg).apply(v, left, jnp.roll(left, -3, axis=2))
+    cfg, _, out = _smoke_condition(cond_dini_detail=True, cond_dini_extremes=True,
+                                   extreme_radii=(2, 4))
     cc = cfg.cond_channels + 3 * cfg.cond_image
     nd = len(cfg.detail_radii)
     assert out.condition.shape[-1] == cc + nd + 4 + 1

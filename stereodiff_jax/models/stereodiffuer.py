@@ -332,16 +332,19 @@ class StereoDiffuer(nn.Module):
         return out
 
 
+def _window(d: jax.Array, r: int, init, op) -> jax.Array:
+    """op-reduction of d [N, h, w] over the (2r + 1)^2 window centred on each pixel
+    (edge-replicated borders)."""
+    k = 2 * int(r) + 1
+    p = jnp.pad(d, ((0, 0), (r, r), (r, r)), mode="edge")
+    return jax.lax.reduce_window(p, init, op, (1, k, k), (1, 1, 1), "VALID")
+
+
 def local_detail(d: jax.Array, radii: tuple) -> jax.Array:
     """d [N, h, w] -> [N, h, w, len(radii)]: d minus its mean over the (2r + 1)^2 window
     centred on each pixel, for each r (edge-replicated borders)."""
-    outs = []
-    for r in radii:
-        k = 2 * int(r) + 1
-        p = jnp.pad(d, ((0, 0), (r, r), (r, r)), mode="edge")
-        box = jax.lax.reduce_window(p, 0.0, jax.lax.add, (1, k, k), (1, 1, 1), "VALID")
-        outs.append(d - box / (k * k))
-    return jnp.stack(outs, axis=-1)
+    return jnp.stack([d - _window(d, r, 0.0, jax.lax.add) / (2 * int(r) + 1) ** 2
+                      for r in radii], axis=-1)
 
 
 def local_extremes(d: jax.Array, radii: tuple) -> jax.Array:
@@ -350,11 +353,7 @@ def local_extremes(d: jax.Array, radii: tuple) -> jax.Array:
     >= 0; edge-replicated borders)."""
     outs = []
     for r in radii:
-        k = 2 * int(r) + 1
-        p = jnp.pad(d, ((0, 0), (r, r), (r, r)), mode="edge")
-        hi = jax.lax.reduce_window(p, -jnp.inf, jax.lax.max, (1, k, k), (1, 1, 1), "VALID")
-        lo = jax.lax.reduce_window(p, jnp.inf, jax.lax.min, (1, k, k), (1, 1, 1), "VALID")
-        outs += [hi - d, d - lo]
+        outs += [_window(d, r, -jnp.inf, jax.lax.max) - d, d - _window(d, r, jnp.inf, jax.lax.min)]
     return jnp.stack(outs, axis=-1)
 
 
