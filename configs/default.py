@@ -131,5 +131,16 @@ def get_config() -> ml_collections.ConfigDict:
     da.synthetic_seed = 0  # training scenes; validation uses synthetic_seed + 1
     da.synthetic_object_range = (0.45, 0.95)  # foreground disparities as fractions of D
     da.synthetic_scale_range = (1.0, 1.0)  # training renders at synthetic_hw x s, s in range
+    # Ours (the paper trains on Scene Flow / KITTI with crops only): training scenes beyond
+    # the base family (synthetic.Variety; 0 = off): the probability of a weak (low-contrast)
+    # texture, the objects' slant (fraction of D across a shape) and the probability of a
+    # floor-and-wall background. Held-out and validation scenes never use them.
+    da.synthetic_low_contrast = 0.0
+    da.synthetic_object_slant = 0.0
+    da.synthetic_ground = 0.0
+    # Ours: strength of a photometric jitter of the training views after the crop (gamma,
+    # contrast, brightness shared; per-view colour gains; pipeline.photometric_jitter); 0 =
+    # none, the paper's crops-only augmentation.
+    da.photometric = 0.0
     da.worker_count = 0  # grain worker processes (0 = in the training process)
     return c

@@ -45,7 +45,7 @@ from stereodiff_jax.checkpoint import (
     restore_variables,
 )
 from stereodiff_jax.data import datasets, pipeline
-from stereodiff_jax.data.synthetic import SyntheticStereo
+from stereodiff_jax.data.synthetic import SyntheticStereo, Variety
 
 
 class TrainingDiverged(RuntimeError):
@@ -55,6 +55,9 @@ class TrainingDiverged(RuntimeError):
 def build_source(config: ml_collections.ConfigDict, which: str = "train"):
     """The dataset named by `config.data.train` (or `.val`)."""
     d = config.data
+    if which == "train" and float(d.get("photometric", 0.0)) < 0:
+        raise ValueError(f"config.data.photometric = {d.photometric} must be >= 0 "
+                         "(0: no photometric jitter)")
     name = d.train if which == "train" else d.val
     hw = tuple(int(v) for v in d.synthetic_hw)
     if name == "synthetic":
@@ -64,7 +67,9 @@ def build_source(config: ml_collections.ConfigDict, which: str = "train"):
                                max_disp=float(config.model.max_disp), seed=seed,
                                object_range=tuple(d.get("synthetic_object_range", (0.45, 0.95))),
                                scale_range=tuple(d.get("synthetic_scale_range", (1.0, 1.0)))
-                               if which == "train" else (1.0, 1.0))
+                               if which == "train" else (1.0, 1.0),
+                               variety=synthetic_variety(config) if which == "train"
+                               else Variety())
     if name == "sceneflow":
         return datasets.SceneFlow(d.sceneflow_root, "train" if which == "train" else "test",
                                   passes=tuple(d.sceneflow_passes),
@@ -82,6 +87,18 @@ def build_source(config: ml_collections.ConfigDict, which: str = "train"):
 
         return PackedSource(d.tfds_name, d.tfds_dir, "train" if which == "train" else "validation")
     raise ValueError(f"config.data.{which} = {name!r} is not a known source")
+
+
+def synthetic_variety(config: ml_collections.ConfigDict) -> Variety:
+    """The training scenes' `synthetic.Variety` from config.data.synthetic_{low_contrast,
+    object_slant, ground} (absent: off). Validation and held-out scenes never use it."""
+    d = config.data
+    try:
+        return Variety(low_contrast=float(d.get("synthetic_low_contrast", 0.0)),
+                       object_slant=float(d.get("synthetic_object_slant", 0.0)),
+                       ground=float(d.get("synthetic_ground", 0.0)))
+    except ValueError as e:
+        raise ValueError(f"config.data.synthetic_*: {e}") from None
 
 
 class ConcatSource:
@@ -314,7 +331,8 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, progress: bool = T
     source = build_source(config, "train")
     loader = pipeline.make_train_loader(source, batch_size=local_batch, crop=t_cfg.crop_size,
                                         seed=int(config.seed),
-                                        worker_count=int(config.data.worker_count))
+                                        worker_count=int(config.data.worker_count),
+                                        photometric=float(config.data.get("photometric", 0.0)))
     it = iter(loader)
     if data_state is not None:
         it.set_state(data_state)

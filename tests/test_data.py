@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from stereodiff_jax.data import datasets, io, pipeline, tfds_pack
-from stereodiff_jax.data.synthetic import SyntheticStereo, render_scene
+from stereodiff_jax.data.synthetic import SyntheticStereo, Variety, render_scene
 
 RNG = np.random.default_rng(0)
 IMG_H, IMG_W = 6, 10
@@ -302,3 +302,93 @@ def test_planes_generator_is_deterministic_and_geometrically_exact():
         assert errs[1] < 0.8 * min(errs[0], errs[2]), (i, errs)
     with pytest.raises(IndexError):
         ds[3]
+
+
+def _warp_errors(s, offsets=(-1.0, 0.0, 1.0)):
+    """Median |left - right(x - d - off)| over pixels the warp keeps inside the frame."""
+    l, r, d = s["left"].astype(np.float32), s["right"].astype(np.float32), s["disp"]
+    ys, xs = np.mgrid[0:d.shape[0], 0:d.shape[1]].astype(np.float32)
+    errs = []
+    for off in offsets:
+        w = cv2.remap(r, xs - d - off, ys, cv2.INTER_LINEAR)
+        m = (xs - d - off) > 1
+        errs.append(float(np.median(np.abs(l - w).mean(-1)[m])))
+    return errs
+
+
+def test_synthetic_variety_keeps_the_layout_and_the_geometry():
+    base = render_scene(11, 96, 192, 64.0, 4, (0.5, 0.85))  # objects above the background
+    # all off is the base family, bit for bit
+    off = render_scene(11, 96, 192, 64.0, 4, (0.5, 0.85), Variety())
+    for k in ("left", "right", "disp"):
+        np.testing.assert_array_equal(base[k], off[k])
+    # weak textures: same disparity map, smaller image gradients on the weakened layers
+    weak = render_scene(11, 96, 192, 64.0, 4, (0.5, 0.85), Variety(low_contrast=1.0))
+    np.testing.assert_array_equal(base["disp"], weak["disp"])
+    g = lambda im: np.abs(np.diff(im["left"].astype(np.float32), axis=1)).mean()  # noqa: E731
+    assert g(weak) < 0.6 * g(base), (g(weak), g(base))
+    # slanted objects: the same shapes (the nonzero-slope pixels sit where the base had
+    # objects), disparity no longer constant on them, and the views still agree at the GT
+    slant = render_scene(11, 96, 192, 64.0, 4, (0.5, 0.85), Variety(object_slant=0.4))
+    fg = base["disp"] > 0.45 * 64 + 1e-3
+    np.testing.assert_array_equal(slant["disp"][~fg], base["disp"][~fg])
+    gy, gx = np.gradient(slant["disp"])
+    interior = cv2.erode(fg.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    assert (np.hypot(gx, gy)[interior] > 1e-3).mean() > 0.5
+    assert 0.02 * 64 - 1e-4 <= slant["disp"].min() and slant["disp"].max() <= 0.97 * 64 + 1e-4
+    for s in (slant, render_scene(3, 96, 192, 64.0, 4, (0.4, 0.85), Variety(0.3, 0.4, 1.0))):
+        errs = _warp_errors(s)
+        assert errs[1] < 0.6 * min(errs[0], errs[2]), errs
+    # a floor: below the wall's row the background disparity grows downwards
+    floor = render_scene(11, 96, 192, 64.0, 0, (0.4, 0.85), Variety(ground=1.0))["disp"]
+    col = floor[:, 96]
+    assert np.all(np.diff(col) >= -1e-4) and col[-1] - col[0] > 0.1 * 64
+    assert np.isclose(col[0], 0.05 * 64, atol=1e-4)  # the wall at the far value
+    with pytest.raises(ValueError, match="low_contrast"):
+        Variety(low_contrast=1.5)
+    with pytest.raises(ValueError, match="object_slant"):
+        Variety(object_slant=-0.1)
+    # the config's fields reach the training source only; bad values name the config
+    from configs import small
+    from stereodiff_jax import train_loop
+
+    cfg = small.get_config()
+    cfg.data.synthetic_size = 2
+    cfg.data.synthetic_object_slant = 0.3
+    cfg.data.synthetic_ground = 0.5
+    assert train_loop.build_source(cfg, "train").variety == Variety(0.0, 0.3, 0.5)
+    assert train_loop.build_source(cfg, "val").variety.off
+    cfg.data.synthetic_ground = 2.0
+    with pytest.raises(ValueError, match=r"config.data.synthetic_\*: Variety.ground"):
+        train_loop.build_source(cfg, "train")
+    cfg.data.synthetic_ground, cfg.data.photometric = 0.5, -1.0
+    with pytest.raises(ValueError, match="config.data.photometric"):
+        train_loop.build_source(cfg, "train")
+
+
+def test_photometric_jitter_changes_colours_only_and_differs_between_views():
+    s = render_scene(4, 48, 96, 64.0)
+    s["valid"] = np.ones_like(s["disp"], bool)
+    a = pipeline.photometric_jitter(s, 1.0, np.random.default_rng(0))
+    b = pipeline.photometric_jitter(s, 1.0, np.random.default_rng(0))
+    for k in ("left", "right"):
+        np.testing.assert_array_equal(a[k], b[k])  # a function of the rng
+        assert a[k].dtype == np.uint8 and not np.array_equal(a[k], s[k])
+    np.testing.assert_array_equal(a["disp"], s["disp"])
+    np.testing.assert_array_equal(a["valid"], s["valid"])
+    # the per-view channel gains make the views' colour ratios differ
+    ratios = []
+    for seed in range(8):
+        j = pipeline.photometric_jitter(s, 1.0, np.random.default_rng(seed))
+        ratios.append(j["right"].reshape(-1, 3).mean(0) / j["left"].reshape(-1, 3).mean(0))
+    base = s["right"].reshape(-1, 3).mean(0) / s["left"].reshape(-1, 3).mean(0)
+    assert np.std(np.array(ratios) / base, axis=0).min() > 0.02
+    # the loader applies it after the crop; geometry untouched, zero strength refused
+    plain = next(iter(pipeline.make_train_loader(_PositionSource(), batch_size=2, crop=(8, 16),
+                                                 seed=3)))
+    jit = next(iter(pipeline.make_train_loader(_PositionSource(), batch_size=2, crop=(8, 16),
+                                               seed=3, photometric=1.0)))
+    np.testing.assert_array_equal(plain["disp"], jit["disp"])
+    assert not np.array_equal(plain["left"], jit["left"])
+    with pytest.raises(ValueError, match="photometric"):
+        pipeline.PhotometricJitter(0.0)

@@ -3,8 +3,9 @@
 Source: any random-access sequence of sample dicts (`datasets.StereoDataset`,
 `synthetic.SyntheticStereo`, a packed tfds data source via `tfds_pack.PackedSource`).
 Operations: a seeded random crop of the config's size taken at the same place in the left
-image, the right image and the disparity (the only augmentation, as in GwcNet), then
-fixed-shape batches (drop_remainder). Shuffling is by seed over ONE global stream of
+image, the right image and the disparity (the only augmentation, as in GwcNet), optionally
+a photometric jitter of the two views (`photometric_jitter`; the CPU recipe's, off in the
+paper's config), then fixed-shape batches (drop_remainder). Shuffling is by seed over ONE global stream of
 examples (`GlobalOrderSampler`): with P processes and a per-process batch b, global batch t
 is stream positions [t b P, (t + 1) b P) whatever P is, and each position's crop is seeded
 by the position, so 1 process and P processes train on the same global batches. The
@@ -53,6 +54,38 @@ class RandomCrop(grain.transforms.RandomMap):
 
     def random_map(self, element: dict, rng: np.random.Generator) -> dict:
         return random_crop(element, self.crop, rng)
+
+
+def photometric_jitter(sample: dict, strength: float, rng: np.random.Generator) -> dict:
+    """Colour changes of both views, partly shared and partly asymmetric (strength s > 0).
+
+    Shared by the views: a gamma exp(U(-0.2 s, 0.2 s)), a contrast U(1 - 0.3 s, 1 + 0.3 s)
+    about mid-grey and a brightness offset U(-20 s, 20 s) grey levels. Per view and colour
+    channel: a gain U(1 - 0.1 s, 1 + 0.1 s), so the views differ as cameras with their own
+    exposure and white balance do. Geometry (disparity, validity) is untouched.
+    """
+    s = float(strength)
+    gamma = float(np.exp(rng.uniform(-0.2 * s, 0.2 * s)))
+    contrast = float(rng.uniform(1 - 0.3 * s, 1 + 0.3 * s))
+    offset = float(rng.uniform(-20 * s, 20 * s))
+    gains = rng.uniform(1 - 0.1 * s, 1 + 0.1 * s, (2, 3)).astype(np.float32)
+    out = dict(sample)
+    for v, key in enumerate(("left", "right")):
+        x = sample[key].astype(np.float32) / 255.0
+        x = 255.0 * np.power(x, gamma)
+        x = (x - 127.5) * contrast + 127.5 + offset
+        out[key] = np.clip(np.round(x * gains[v]), 0, 255).astype(np.uint8)
+    return out
+
+
+class PhotometricJitter(grain.transforms.RandomMap):
+    def __init__(self, strength: float):
+        if not float(strength) > 0:
+            raise ValueError(f"photometric strength must be > 0, got {strength}")
+        self.strength = float(strength)
+
+    def random_map(self, element: dict, rng: np.random.Generator) -> dict:
+        return photometric_jitter(element, self.strength, rng)
 
 
 class GlobalOrderSampler:
@@ -105,8 +138,11 @@ def make_train_loader(
     num_epochs: Optional[int] = None,
     shard_by_process: bool = True,
     shard: Optional[grain.sharding.ShardOptions] = None,
+    photometric: float = 0.0,
 ) -> grain.DataLoader:
     """A shuffled, cropped, batched loader over `source` (per-process batch `batch_size`).
+
+    photometric: strength of `photometric_jitter` after the crop (0: none).
 
     shard: this loader's part of the global stream; by default this JAX process's
     (`ShardByJaxProcess`), or none with `shard_by_process=False`.
@@ -121,6 +157,8 @@ def make_train_loader(
     return grain.DataLoader(
         data_source=source,
         sampler=sampler,
-        operations=[RandomCrop(crop), grain.transforms.Batch(int(batch_size), drop_remainder=True)],
+        operations=[RandomCrop(crop)]
+        + ([PhotometricJitter(photometric)] if float(photometric) > 0 else [])
+        + [grain.transforms.Batch(int(batch_size), drop_remainder=True)],
         worker_count=int(worker_count),
     )
