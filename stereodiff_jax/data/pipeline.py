@@ -3,13 +3,13 @@
 Source: any random-access sequence of sample dicts (`datasets.StereoDataset`,
 `synthetic.SyntheticStereo`, a packed tfds data source via `tfds_pack.PackedSource`).
 Operations: a seeded random crop of the config's size taken at the same place in the left
-image, the right image and the disparity (the only augmentation, as in GwcNet), optionally
-a photometric jitter of the two views (`photometric_jitter`; the CPU recipe's, off in the
-paper's config), then fixed-shape batches (drop_remainder). Shuffling is by seed over ONE global stream of
-examples (`GlobalOrderSampler`): with P processes and a per-process batch b, global batch t
-is stream positions [t b P, (t + 1) b P) whatever P is, and each position's crop is seeded
-by the position, so 1 process and P processes train on the same global batches. The
-iterator state (`get_state` / `set_state`, one per process) is saved with every
+image, the right image and the disparity (by default the only augmentation, as in GwcNet),
+optionally a photometric jitter of the two views (`photometric_jitter`; ours, off in both
+configs), then fixed-shape batches (drop_remainder). Shuffling is by seed over ONE global
+stream of examples (`GlobalOrderSampler`): with P processes and a per-process batch b,
+global batch t is stream positions [t b P, (t + 1) b P) whatever P is, and each position's
+crop is seeded by the position, so 1 process and P processes train on the same global
+batches. The iterator state (`get_state` / `set_state`, one per process) is saved with every
 checkpoint, so a resumed run sees exactly the batches an uninterrupted one would.
 """
 
