@@ -144,6 +144,18 @@ def test_bundled_middlebury():
     assert 0.9 < s["valid"].mean() < 1.0 and np.all(s["disp"][~s["valid"]] == 0)
 
 
+def _warp_errors(s, offsets=(-1.0, 0.0, 1.0)):
+    """Median |left - right(x - d - off)| over pixels the warp keeps inside the frame."""
+    l, r, d = s["left"].astype(np.float32), s["right"].astype(np.float32), s["disp"]
+    ys, xs = np.mgrid[0:d.shape[0], 0:d.shape[1]].astype(np.float32)
+    errs = []
+    for off in offsets:
+        w = cv2.remap(r, xs - d - off, ys, cv2.INTER_LINEAR)
+        m = (xs - d - off) > 1
+        errs.append(float(np.median(np.abs(l - w).mean(-1)[m])))
+    return errs
+
+
 def test_synthetic_is_deterministic_and_geometrically_exact():
     ds = SyntheticStereo(size=3, height=64, width=128, max_disp=64.0, seed=5)
     a, b = ds[1], SyntheticStereo(size=3, height=64, width=128, max_disp=64.0, seed=5)[1]
@@ -151,14 +163,8 @@ def test_synthetic_is_deterministic_and_geometrically_exact():
         np.testing.assert_array_equal(a[k], b[k])
     assert not np.array_equal(ds[0]["left"], ds[1]["left"])
     s = render_scene(7, 64, 128, 64.0)
-    l, r, d = s["left"].astype(np.float32), s["right"].astype(np.float32), s["disp"]
-    assert 0 < d.min() and d.max() < 64 * 0.95
-    ys, xs = np.mgrid[0:64, 0:128].astype(np.float32)
-    errs = []
-    for off in (-1.0, 0.0, 1.0):  # warping the right view by the GT disparity fits best
-        w = cv2.remap(r, xs - d - off, ys, cv2.INTER_LINEAR)
-        m = (xs - d - off) > 1
-        errs.append(np.median(np.abs(l - w).mean(-1)[m]))
+    assert 0 < s["disp"].min() and s["disp"].max() < 64 * 0.95
+    errs = _warp_errors(s)  # warping the right view by the GT disparity fits best
     assert errs[1] < 0.6 * min(errs[0], errs[2]), errs
     with pytest.raises(IndexError):
         ds[3]
@@ -302,18 +308,6 @@ def test_planes_generator_is_deterministic_and_geometrically_exact():
         assert errs[1] < 0.8 * min(errs[0], errs[2]), (i, errs)
     with pytest.raises(IndexError):
         ds[3]
-
-
-def _warp_errors(s, offsets=(-1.0, 0.0, 1.0)):
-    """Median |left - right(x - d - off)| over pixels the warp keeps inside the frame."""
-    l, r, d = s["left"].astype(np.float32), s["right"].astype(np.float32), s["disp"]
-    ys, xs = np.mgrid[0:d.shape[0], 0:d.shape[1]].astype(np.float32)
-    errs = []
-    for off in offsets:
-        w = cv2.remap(r, xs - d - off, ys, cv2.INTER_LINEAR)
-        m = (xs - d - off) > 1
-        errs.append(float(np.median(np.abs(l - w).mean(-1)[m])))
-    return errs
 
 
 def test_synthetic_variety_keeps_the_layout_and_the_geometry():
