@@ -53,7 +53,9 @@ def _jax_worker(args):
     from stereodiff_jax.losses import stereodiffuer_loss, training_valid_mask
     from stereodiff_jax.models.stereodiffuer import StereoDiffuer, init_model_variables
 
-    cfg = dataclasses.replace(model_config(load_config(args.config)), conv3d_impl=args.impl)
+    impl, impl2d = os.environ.get(_IMPL_ENV, args.impl), os.environ.get(_CONV2D_ENV, "xla")
+    cfg = dataclasses.replace(model_config(load_config(args.config)), conv3d_impl=impl,
+                              conv2d_impl=impl2d)
     B, H, W = args.batch, args.height, args.width
     variables = init_model_variables(cfg, jax.random.PRNGKey(0), H, W, B)
     model = StereoDiffuer(cfg)
@@ -77,7 +79,7 @@ def _jax_worker(args):
         return jax.grad(loss)(v["params"])
 
     progs = {}
-    info = {"framework": "jax", "jax": jax.__version__, "impl": args.impl}
+    info = {"framework": "jax", "jax": jax.__version__, "impl": impl, "conv2d_impl": impl2d}
     for name, fn in (("forward", fwd), ("train_step", step)):
         t = time.perf_counter()
         compiled = jax.jit(fn).lower(variables, left, right).compile()
@@ -341,8 +343,14 @@ def _jax_profile(progs, args, out_dir):
 # ----------------------------------------------------------------------------- parent
 
 
-# JAX worker environments (--jax_variants): the package's XLA:CPU defaults, or without them.
-JAX_VARIANTS = {"package": {}, "ynnpack": {"STEREODIFF_XLA_DEFAULTS": "0"}}
+# JAX worker environments (--jax_variants): the package's XLA:CPU defaults ("package"),
+# without them ("ynnpack"), or with the convolutions on oneDNN (stereodiff_jax/onednn.py,
+# pip install -e '.[onednn]'): all of them ("onednn": conv3d_impl and conv2d_impl) or the
+# 3-D ones only ("onednn3d"). _IMPL_ENV overrides --impl.
+_IMPL_ENV, _CONV2D_ENV = "STEREODIFF_BENCH_IMPL", "STEREODIFF_BENCH_CONV2D"
+JAX_VARIANTS = {"package": {}, "ynnpack": {"STEREODIFF_XLA_DEFAULTS": "0"},
+                "onednn": {_IMPL_ENV: "onednn", _CONV2D_ENV: "onednn"},
+                "onednn3d": {_IMPL_ENV: "onednn"}}
 
 
 class _Worker:
@@ -394,7 +402,7 @@ def main(argv=None):
     ap.add_argument("--batch", type=int, default=1)
     ap.add_argument("--small_step", action="store_true",
                     help="the small config's training crop: configs/small.py, batch 2, 128 x 256")
-    ap.add_argument("--impl", default="fast", help="our conv3d_impl (fast | lax)")
+    ap.add_argument("--impl", default="fast", help="our conv3d_impl (fast | lax | onednn)")
     ap.add_argument("--torch_layout", default="channels_last", choices=("channels_last", "default"))
     ap.add_argument("--rounds", type=int, default=5, help="alternations of JAX and PyTorch")
     ap.add_argument("--repeats", type=int, default=3, help="calls per turn (median taken)")

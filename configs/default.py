@@ -62,6 +62,10 @@ def get_config() -> ml_collections.ConfigDict:
     m.stop_grad_dini = False  # stop the gradient of D_ini inside the condition (ablation)
     m.refine_stride = 1  # the U-Net runs at H / refine_stride (1 = full resolution)
     m.conv3d_impl = "auto"  # "fast" (CPU-friendly equivalent forms), "lax" (XLA's own), "auto" (fast on CPU)
+    # "onednn" (3-D) and conv2d_impl = "onednn" (2-D): float32 convolutions on oneDNN, the
+    # library PyTorch's CPU convolutions use (pip install -e '.[onednn]'; CPU only); "auto"
+    # picks them on a single CPU device where the extension builds (stereodiff_jax/onednn.py).
+    m.conv2d_impl = "auto"  # "auto" | "xla" (XLA's own 2-D convs) | "onednn"
     m.remat = False  # rematerialise hourglasses, U-Net blocks and normalisations (memory)
     m.remat_policy = "nothing"  # what remat keeps: "nothing" | "dots" | "dots_no_batch"
     m.compute_dtype = "float32"  # "bfloat16": convs / matmuls in bf16, float32 islands (issue 11)

@@ -24,7 +24,8 @@ import orbax.checkpoint as ocp
 
 COMPATIBILITY_SECTIONS = ("model", "diffusion")
 # Fields that may differ between the run that wrote a checkpoint and the one reading it.
-RUNTIME_FIELDS = {("model", "conv3d_impl"), ("model", "remat"), ("diffusion", "num_steps"),
+RUNTIME_FIELDS = {("model", "conv3d_impl"), ("model", "conv2d_impl"), ("model", "remat"),
+                  ("diffusion", "num_steps"),
                   ("diffusion", "eval_seed"), ("diffusion", "start"), ("diffusion", "clip_y0"),
                   ("diffusion", "single_step")}
 

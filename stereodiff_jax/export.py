@@ -26,6 +26,7 @@ in NumPy exactly as `predict` does, and crops the result.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 from typing import Callable, Optional, Sequence
@@ -56,6 +57,12 @@ def export_predict(variables, config, height: Optional[int], width: Optional[int
     from stereodiff_jax import inference
 
     settings = inference.SamplerSettings.from_config(config, int(num_steps))
+    # XLA's own convolution forms: oneDNN's are custom calls, which jax.export does not
+    # serialise (stereodiff_jax/onednn.py). Runtime fields only: the weights are the same.
+    m = settings.model
+    settings = dataclasses.replace(settings, model=dataclasses.replace(
+        m, conv3d_impl="lax" if m.conv3d_impl == "lax" else "fast",
+        conv2d_impl="xla"))
     keys = inference.sample_keys(jax.random.PRNGKey(int(config.diffusion.eval_seed)), 1)
     if (height is None) != (width is None):
         raise ValueError("give both height and width, or neither (any size)")

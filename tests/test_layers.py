@@ -5,7 +5,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from stereodiff_jax import onednn
 from stereodiff_jax.models import layers as L
+
+# Every form; "onednn" only where its extension builds (tests/test_onednn.py says why not).
+IMPL_PARAMS = [pytest.param(i, marks=pytest.mark.skipif(
+    i == "onednn" and not onednn.available(), reason="oneDNN extension unavailable"))
+    for i in L.IMPLS]
 
 X = jax.random.normal(jax.random.PRNGKey(0), (2, 4, 6, 8, 3))
 K = jax.random.normal(jax.random.PRNGKey(1), (3, 3, 3, 3, 5)) * 0.3
@@ -37,7 +43,7 @@ def _numpy_conv_transpose(x, k):
     return out[:, 1 : 2 * D + 1, 1 : 2 * H + 1, 1 : 2 * W + 1]
 
 
-@pytest.mark.parametrize("impl", L.IMPLS)
+@pytest.mark.parametrize("impl", IMPL_PARAMS)
 def test_forms_match_numpy_definitions(impl):
     x, k = np.asarray(X, np.float64), np.asarray(K, np.float64)
     np.testing.assert_allclose(L.conv3d_s1(X, K, impl), _numpy_conv3d(x, k, 1), atol=2e-4)
@@ -58,7 +64,7 @@ def test_fast_and_lax_gradients_agree(fn):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
 
 
-@pytest.mark.parametrize("impl", L.IMPLS)
+@pytest.mark.parametrize("impl", IMPL_PARAMS)
 def test_single_output_channel_head_form(impl):
     k1 = K[..., :1]
     ref = _numpy_conv3d(np.asarray(X, np.float64), np.asarray(k1, np.float64), 1)
@@ -77,7 +83,8 @@ def test_stride2_needs_even_sizes_and_impl_is_checked():
 
 
 def test_auto_impl_is_fast_on_cpu():
-    assert L.resolve_impl("auto") == ("fast" if jax.default_backend() == "cpu" else "lax")
+    cpu = "onednn" if onednn.preferred() else "fast"
+    assert L.resolve_impl("auto") == (cpu if jax.default_backend() == "cpu" else "lax")
     with pytest.raises(ValueError, match="conv3d_impl"):
         L.resolve_impl("cudnn")
 

@@ -12,7 +12,7 @@ from typing import Any, Sequence
 import flax.linen as nn
 import jax.numpy as jnp
 
-from stereodiff_jax.models.layers import BasicBlock, ConvBN2D, he_fan_out
+from stereodiff_jax.models.layers import BasicBlock, ConvBN2D, conv2d_fn, he_fan_out
 
 
 class FeatureExtractor(nn.Module):
@@ -26,26 +26,28 @@ class FeatureExtractor(nn.Module):
     norm: str = "batch"
     dtype: Any = jnp.float32
     remat: bool = False  # rematerialise the normalisations
+    conv2d_impl: str = "auto"  # layers.conv2d_fn
 
     @nn.compact
     def __call__(self, x, train: bool):
         s = self.stem_channels
-        n, dt, rm = self.norm, self.dtype, self.remat
+        n, dt, rm, ci = self.norm, self.dtype, self.remat, self.conv2d_impl
         x = x.astype(dt)
-        x = ConvBN2D(s, 3, 2, norm=n, dtype=dt, remat=rm, name="stem0")(x, train)
-        x = ConvBN2D(s, 3, 1, norm=n, dtype=dt, remat=rm, name="stem1")(x, train)
-        x = ConvBN2D(s, 3, 1, norm=n, dtype=dt, remat=rm, name="stem2")(x, train)
+        x = ConvBN2D(s, 3, 2, norm=n, dtype=dt, remat=rm, conv2d_impl=ci, name="stem0")(x, train)
+        x = ConvBN2D(s, 3, 1, norm=n, dtype=dt, remat=rm, conv2d_impl=ci, name="stem1")(x, train)
+        x = ConvBN2D(s, 3, 1, norm=n, dtype=dt, remat=rm, conv2d_impl=ci, name="stem2")(x, train)
         outs = []
         strides = (1, 2, 1, 1)
         dilations = (1, 1, 1, 2)
         for li, (ch, nb, st, dil) in enumerate(zip(self.channels, self.blocks, strides, dilations)):
             for bi in range(nb):
-                x = BasicBlock(ch, st if bi == 0 else 1, dil, n, dt, rm,
+                x = BasicBlock(ch, st if bi == 0 else 1, dil, n, dt, rm, ci,
                                name=f"layer{li + 1}_{bi}")(x, train)
             outs.append(x)
         l2, l3, l4 = outs[1], outs[2], outs[3]
         g = jnp.concatenate([l2, l3, l4], axis=-1)
-        c = ConvBN2D(self.concat_hidden, 3, 1, norm=n, dtype=dt, remat=rm, name="concat0")(g, train)
+        c = ConvBN2D(self.concat_hidden, 3, 1, norm=n, dtype=dt, remat=rm, conv2d_impl=ci,
+                     name="concat0")(g, train)
         c = nn.Conv(self.concat_channels, (1, 1), use_bias=False, kernel_init=he_fan_out,
-                    dtype=dt, name="concat1")(c)
+                    dtype=dt, conv_general_dilated=conv2d_fn(ci), name="concat1")(c)
         return g, c, l4

@@ -39,7 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-IMPLS = ("fast", "lax")
+IMPLS = ("fast", "lax", "onednn")
 
 # GwcNet's initialisation: normal with He variance computed on the fan-out.
 he_fan_out = nn.initializers.variance_scaling(2.0, "fan_out", "normal")
@@ -49,9 +49,15 @@ _DN2 = ("NHWC", "HWIO", "NHWC")
 
 
 def resolve_impl(impl: str) -> str:
-    """"auto" -> "fast" on the CPU backend (where it was measured faster), else "lax"."""
+    """"auto" -> "onednn" on a single CPU device with the oneDNN extension available
+    (`onednn.preferred`), else "fast" on the CPU backend (where it was measured faster than
+    XLA's own), else "lax"."""
     if impl == "auto":
-        return "fast" if jax.default_backend() == "cpu" else "lax"
+        if jax.default_backend() != "cpu":
+            return "lax"
+        from stereodiff_jax import onednn
+
+        return "onednn" if onednn.preferred() else "fast"
     if impl not in IMPLS:
         raise ValueError(f"conv3d_impl must be 'auto' or one of {IMPLS}, got {impl!r}")
     return impl
@@ -77,6 +83,36 @@ def checkpoint_policy(name: str):
 def _check_impl(impl: str) -> None:
     if impl not in IMPLS:
         raise ValueError(f"conv3d_impl must be one of {IMPLS}, got {impl!r}")
+    if impl == "onednn":
+        from stereodiff_jax import onednn
+
+        onednn.require()
+
+
+CONV2D_IMPLS = ("auto", "xla", "onednn")
+
+
+def conv2d_fn(impl: str):
+    """The `conv_general_dilated` that Flax's nn.Conv gets for a 2-D conv implementation:
+    None (XLA's own) for "xla", oneDNN's adapter for "onednn" (float32, undilated convs;
+    others fall back to lax inside it); "auto" is "onednn" where `onednn.preferred()`."""
+    if impl == "auto":
+        from stereodiff_jax import onednn
+
+        impl = "onednn" if onednn.preferred() else "xla"
+    if impl == "xla":
+        return None
+    if impl == "onednn":
+        from stereodiff_jax import onednn
+
+        onednn.require()
+        return onednn.conv_general_dilated
+    raise ValueError(f"conv2d_impl must be one of {CONV2D_IMPLS}, got {impl!r}")
+
+
+def _onednn_dtype_ok(x, k) -> bool:
+    """oneDNN's form is float32 only: other compute dtypes take the "fast" form."""
+    return x.dtype == jnp.float32 and k.dtype == jnp.float32
 
 
 def _conv3d_depth_stacked(x: jax.Array, k: jax.Array, hw_padding) -> jax.Array:
@@ -158,6 +194,10 @@ def conv3d_s1(x: jax.Array, k: jax.Array, impl: str = "fast") -> jax.Array:
     if impl == "lax":
         return lax.conv_general_dilated(x, k, (1, 1, 1), [(p, p)] * 3, dimension_numbers=_DN3,
                                         precision=lax.Precision.HIGHEST)
+    if impl == "onednn" and _onednn_dtype_ok(x, k):
+        from stereodiff_jax import onednn
+
+        return onednn.conv(x, k, (1, 1, 1), (p, p, p))
     if k.shape[-1] <= SMALL_COUT:
         return _conv3d_s1_small_out(x, k)
     return _conv3d_s1_dcat(x, k)
@@ -215,6 +255,10 @@ def conv3d_s2(x: jax.Array, k: jax.Array, impl: str = "fast") -> jax.Array:
     _check_even(x, "a stride-2 3-D conv")
     if impl == "lax":
         return _conv3d_s2_lax(x, k)
+    if impl == "onednn" and _onednn_dtype_ok(x, k):
+        from stereodiff_jax import onednn
+
+        return onednn.conv(x, k, (2, 2, 2), (1, 1, 1))
     return _conv3d_s2_hybrid(x, k)
 
 
@@ -243,6 +287,10 @@ def conv_transpose3d_s2(x: jax.Array, k: jax.Array, impl: str = "fast") -> jax.A
         raise ValueError(f"conv_transpose3d_s2 supports 3x3x3 kernels, got {k.shape[:3]}")
     if impl == "lax":
         return _conv_transpose3d_lax(x, k)
+    if impl == "onednn" and _onednn_dtype_ok(x, k):
+        from stereodiff_jax import onednn
+
+        return onednn.conv_transpose_s2(x, k)
     return _conv_transpose3d_phase(x, k)
 
 
@@ -556,13 +604,15 @@ class ConvBN2D(nn.Module):
     norm: str = "batch"
     dtype: Any = jnp.float32
     remat: bool = False  # rematerialise the normalisation (see Norm)
+    conv2d_impl: str = "auto"  # conv2d_fn
 
     @nn.compact
     def __call__(self, x, train: bool):
         pad = self.dilation * (self.kernel_size // 2)
         x = nn.Conv(self.features, (self.kernel_size,) * 2, strides=self.strides,
                     padding=((pad, pad), (pad, pad)), kernel_dilation=self.dilation,
-                    use_bias=False, kernel_init=he_fan_out, dtype=self.dtype, name="conv")(x)
+                    use_bias=False, kernel_init=he_fan_out, dtype=self.dtype,
+                    conv_general_dilated=conv2d_fn(self.conv2d_impl), name="conv")(x)
         x = Norm(self.norm, self.remat, name="norm")(x, train)
         return nn.relu(x) if self.relu else x
 
@@ -576,16 +626,17 @@ class BasicBlock(nn.Module):
     norm: str = "batch"
     dtype: Any = jnp.float32
     remat: bool = False
+    conv2d_impl: str = "auto"
 
     @nn.compact
     def __call__(self, x, train: bool):
         n, dt, rm = self.norm, self.dtype, self.remat
         y = ConvBN2D(self.features, 3, self.strides, self.dilation, relu=True, norm=n, dtype=dt,
-                     remat=rm, name="conv1")(x, train)
+                     remat=rm, conv2d_impl=self.conv2d_impl, name="conv1")(x, train)
         y = ConvBN2D(self.features, 3, 1, self.dilation, relu=False, norm=n, dtype=dt,
-                     remat=rm, name="conv2")(y, train)
+                     remat=rm, conv2d_impl=self.conv2d_impl, name="conv2")(y, train)
         if self.strides != 1 or x.shape[-1] != self.features:
             x = ConvBN2D(self.features, 1, self.strides, relu=False, norm=n, dtype=dt,
-                         remat=rm, name="downsample")(x, train)
+                         remat=rm, conv2d_impl=self.conv2d_impl, name="downsample")(x, train)
         return x + y
 

@@ -118,6 +118,10 @@ class ModelConfig:
     stop_grad_dini: bool = False
     refine_stride: int = 1
     conv3d_impl: str = "auto"
+    # 2-D convolutions (feature extractor, U-Net): "xla" (XLA's own), "onednn" (float32 on
+    # oneDNN, stereodiff_jax/onednn.py; the `onednn` extra) or "auto" (oneDNN on a single CPU
+    # device where available, else XLA's). Ours, issue 12.
+    conv2d_impl: str = "auto"
     remat: bool = False
     remat_policy: str = "nothing"  # what a rematerialised block keeps: layers.checkpoint_policy
     # Mixed precision (issue 11): parameters, optimiser state, normalisation statistics,
@@ -133,8 +137,12 @@ class ModelConfig:
             )
         if self.refine_stride not in (1, 2, 4):
             raise ValueError(f"refine_stride must be 1, 2 or 4, got {self.refine_stride}")
-        if self.conv3d_impl not in ("auto", "fast", "lax"):
-            raise ValueError(f"conv3d_impl must be 'auto', 'fast' or 'lax', got {self.conv3d_impl!r}")
+        if self.conv3d_impl not in ("auto", "fast", "lax", "onednn"):
+            raise ValueError("conv3d_impl must be 'auto', 'fast', 'lax' or 'onednn', got "
+                             f"{self.conv3d_impl!r}")
+        if self.conv2d_impl not in ("auto", "xla", "onednn"):
+            raise ValueError("conv2d_impl must be 'auto', 'xla' or 'onednn', got "
+                             f"{self.conv2d_impl!r}")
         if self.cond_norm not in ("none", "layer"):
             raise ValueError(f"cond_norm must be 'none' or 'layer', got {self.cond_norm!r}")
         if self.condition not in ("dini_and_cprime", "dini_only"):
@@ -200,7 +208,7 @@ class StereoDiffuer(nn.Module):
         dt = jnp.dtype(c.compute_dtype)
         self.features = FeatureExtractor(c.stem_channels, c.channels, c.blocks,
                                          c.concat_channels, c.concat_hidden, c.norm, dt,
-                                         c.remat)
+                                         c.remat, c.conv2d_impl)
         self.gammas = [Gamma(c.gamma_channels, c.conv3d_impl, c.remat, c.norm, dt,
                              c.remat_policy, name=f"gamma{k}") for k in range(c.scales)]
         if c.attention == "sap":
@@ -216,7 +224,7 @@ class StereoDiffuer(nn.Module):
         if c.refinement == "diffusion":
             self.unet = ConditionalUNet(c.unet_base, c.unet_mults, c.unet_res_blocks,
                                         c.unet_groups, c.time_dim, c.time_hidden, c.remat, dt,
-                                        c.remat_policy)
+                                        c.remat_policy, c.conv2d_impl)
         elif c.refinement == "cnn":
             self.refiner = CNNRefiner(c.unet_base, dt)
         elif c.refinement == "convgru":

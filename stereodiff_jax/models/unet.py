@@ -17,7 +17,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from stereodiff_jax.models.layers import checkpoint_policy
+from stereodiff_jax.models.layers import checkpoint_policy, conv2d_fn
 
 
 def timestep_embedding(j: jax.Array, dim: int) -> jax.Array:
@@ -34,18 +34,21 @@ class ResBlock(nn.Module):
     channels: int
     groups: int
     dtype: Any = jnp.float32
+    conv2d_impl: str = "auto"  # layers.conv2d_fn
 
     @nn.compact
     def __call__(self, x, emb):
-        dt = self.dtype
+        dt, cf = self.dtype, conv2d_fn(self.conv2d_impl)
         # GroupNorm computes its statistics in float32 whatever dt is (Flax's _compute_stats).
-        h = nn.Conv(self.channels, (3, 3), padding="SAME", dtype=dt, name="conv1")(
+        h = nn.Conv(self.channels, (3, 3), padding="SAME", dtype=dt, conv_general_dilated=cf,
+                    name="conv1")(
             nn.swish(nn.GroupNorm(self.groups, dtype=dt, name="norm1")(x)))
         h = h + nn.Dense(self.channels, dtype=dt, name="emb")(nn.swish(emb))[:, None, None, :]
-        h = nn.Conv(self.channels, (3, 3), padding="SAME", dtype=dt, name="conv2")(
+        h = nn.Conv(self.channels, (3, 3), padding="SAME", dtype=dt, conv_general_dilated=cf,
+                    name="conv2")(
             nn.swish(nn.GroupNorm(self.groups, dtype=dt, name="norm2")(h)))
         if x.shape[-1] != self.channels:
-            x = nn.Conv(self.channels, (1, 1), dtype=dt, name="skip")(x)
+            x = nn.Conv(self.channels, (1, 1), dtype=dt, conv_general_dilated=cf, name="skip")(x)
         return x + h
 
 
@@ -54,19 +57,21 @@ class SelfAttention(nn.Module):
 
     groups: int
     dtype: Any = jnp.float32
+    conv2d_impl: str = "auto"
 
     @nn.compact
     def __call__(self, x):
         B, H, W, C = x.shape
-        dt = self.dtype
+        dt, cf = self.dtype, conv2d_fn(self.conv2d_impl)
         h = nn.GroupNorm(self.groups, dtype=dt, name="norm")(x)
-        qkv = nn.Conv(3 * C, (1, 1), dtype=dt, name="qkv")(h).reshape(B, H * W, 3, C)
+        qkv = nn.Conv(3 * C, (1, 1), dtype=dt, conv_general_dilated=cf, name="qkv")(h)
+        qkv = qkv.reshape(B, H * W, 3, C)
         q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
         # Float32 island: the logits and their softmax over all tokens.
         logits = jnp.einsum("bqc,bkc->bqk", q, k, preferred_element_type=jnp.float32)
         att = jax.nn.softmax(logits / math.sqrt(C), axis=-1)
         out = jnp.einsum("bqk,bkc->bqc", att.astype(dt), v).reshape(B, H, W, C)
-        return x + nn.Conv(C, (1, 1), dtype=dt, name="proj")(out)
+        return x + nn.Conv(C, (1, 1), dtype=dt, conv_general_dilated=cf, name="proj")(out)
 
 
 class ConditionalUNet(nn.Module):
@@ -81,6 +86,7 @@ class ConditionalUNet(nn.Module):
     remat: bool = False
     dtype: Any = jnp.float32
     remat_policy: str = "nothing"
+    conv2d_impl: str = "auto"  # layers.conv2d_fn: XLA's 2-D convs or oneDNN's
 
     @nn.compact
     def __call__(self, y, j, cond):
@@ -92,7 +98,7 @@ class ConditionalUNet(nn.Module):
                              f"(pad with geometry.pad_to_multiple)")
         if j.shape != (N,):
             raise ValueError(f"j must have shape ({N},), got {j.shape}")
-        dt = self.dtype
+        dt, cf = self.dtype, conv2d_fn(self.conv2d_impl)
         # The schedule index's embedding is computed in float32 (sin of j up to 999 needs the
         # digits), then the MLP runs in the compute dtype.
         emb = timestep_embedding(j, self.time_dim)
@@ -102,32 +108,35 @@ class ConditionalUNet(nn.Module):
                  if self.remat else ResBlock)
 
         x = jnp.concatenate([y[..., None].astype(dt), cond.astype(dt)], axis=-1)
-        hcur = nn.Conv(self.base_channels, (3, 3), padding="SAME", dtype=dt, name="stem")(x)
+        hcur = nn.Conv(self.base_channels, (3, 3), padding="SAME", dtype=dt,
+                       conv_general_dilated=cf, name="stem")(x)
         skips = [hcur]
         for li, mult in enumerate(self.channel_mults):
             ch = self.base_channels * mult
             for bi in range(self.res_blocks):
-                hcur = block(ch, self.groups, dt, name=f"down{li}_{bi}")(hcur, emb)
+                hcur = block(ch, self.groups, dt, self.conv2d_impl,
+                             name=f"down{li}_{bi}")(hcur, emb)
                 skips.append(hcur)
             if li != levels - 1:
                 hcur = nn.Conv(hcur.shape[-1], (3, 3), strides=2, padding=((1, 1), (1, 1)),
-                               dtype=dt, name=f"downsample{li}")(hcur)
+                               dtype=dt, conv_general_dilated=cf, name=f"downsample{li}")(hcur)
                 skips.append(hcur)
         ch = hcur.shape[-1]
-        hcur = block(ch, self.groups, dt, name="mid0")(hcur, emb)
-        hcur = SelfAttention(self.groups, dt, name="mid_attn")(hcur)
-        hcur = block(ch, self.groups, dt, name="mid1")(hcur, emb)
+        hcur = block(ch, self.groups, dt, self.conv2d_impl, name="mid0")(hcur, emb)
+        hcur = SelfAttention(self.groups, dt, self.conv2d_impl, name="mid_attn")(hcur)
+        hcur = block(ch, self.groups, dt, self.conv2d_impl, name="mid1")(hcur, emb)
         for li in reversed(range(levels)):
             ch = self.base_channels * self.channel_mults[li]
             for bi in range(self.res_blocks + 1):
-                hcur = block(ch, self.groups, dt, name=f"up{li}_{bi}")(
+                hcur = block(ch, self.groups, dt, self.conv2d_impl, name=f"up{li}_{bi}")(
                     jnp.concatenate([hcur, skips.pop()], axis=-1), emb)
             if li != 0:
                 n_, hh, ww, cc = hcur.shape
                 hcur = jax.image.resize(hcur, (n_, 2 * hh, 2 * ww, cc), method="nearest")
-                hcur = nn.Conv(cc, (3, 3), padding="SAME", dtype=dt, name=f"upsample{li}")(hcur)
+                hcur = nn.Conv(cc, (3, 3), padding="SAME", dtype=dt, conv_general_dilated=cf,
+                               name=f"upsample{li}")(hcur)
         hcur = nn.swish(nn.GroupNorm(self.groups, dtype=dt, name="out_norm")(hcur))
         # Float32 island: the one-channel output is y0_hat, the sampler's float32 state.
         out = nn.Conv(1, (3, 3), padding="SAME", kernel_init=nn.initializers.zeros,
-                      dtype=jnp.float32, name="out")(hcur)
+                      dtype=jnp.float32, conv_general_dilated=cf, name="out")(hcur)
         return out[..., 0]
