@@ -36,7 +36,7 @@ import numpy as np  # noqa: E402
 
 from stereodiff_jax import inference, memory  # noqa: E402
 from stereodiff_jax import train_step as step_lib  # noqa: E402
-from stereodiff_jax.config_utils import load_config  # noqa: E402
+from stereodiff_jax.config_utils import apply_overrides, load_config, parse_overrides  # noqa: E402
 from stereodiff_jax.geometry import padding_for  # noqa: E402
 from stereodiff_jax.models.stereodiffuer import SIZE_MULTIPLE  # noqa: E402
 
@@ -155,6 +155,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--predict_hw", default=None, help="H,W of the predicted frame")
     ap.add_argument("--train_batch", type=int, default=None)
     ap.add_argument("--train_hw", default=None, help="H,W of the training crops")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="config override, e.g. --set model.conv3d_impl=fast (repeatable)")
     args = ap.parse_args(argv)
     skip = {s for s in args.skip.split(",") if s}
     steps = [int(s) for s in args.steps.split(",") if s]
@@ -167,13 +169,14 @@ def main(argv=None) -> dict:
     hw = lambda v: tuple(int(x) for x in v.split(","))  # noqa: E731
     if args.config:
         config = load_config(args.config)
+    apply_overrides(config, parse_overrides(args.set))
     predict_hw = hw(args.predict_hw) if args.predict_hw else predict_hw
     train_hw = hw(args.train_hw) if args.train_hw else train_hw
     train_batch = args.train_batch or train_batch
     d = jax.devices()
     report = {"device": {"kind": d[0].device_kind, "backend": jax.default_backend(),
                          "count": len(d), "jax": jax.__version__,
-                         "config": config.name}}
+                         "config": config.name, "overrides": args.set}}
 
     def write():
         os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)

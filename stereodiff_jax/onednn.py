@@ -64,8 +64,9 @@ def _cache_dir() -> str:
                           os.path.join(os.path.expanduser("~"), ".cache", "stereodiff_jax"))
 
 
-def build(verbose: bool = False) -> str:
-    """Compiles the extension if no matching build is cached; returns the .so path."""
+def build(verbose: bool = True) -> str:
+    """Compiles the extension if no matching build is cached (saying so on stderr unless
+    not `verbose`); returns the .so path."""
     inc, lib = _find_onednn()
     jax_inc = jax.ffi.include_dir()
     cxx = os.environ.get("CXX", "g++")
@@ -80,6 +81,9 @@ def build(verbose: bool = False) -> str:
     if os.path.exists(out):
         return out
     os.makedirs(_cache_dir(), exist_ok=True)
+    if verbose:
+        print(f"stereodiff_jax: building the oneDNN convolutions once ({out})", file=sys.stderr,
+              flush=True)
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=_cache_dir())
     os.close(fd)
     cmd = [cxx, "-O2", "-std=c++17", "-shared", "-fPIC", "-w", "-I", jax_inc, "-I", inc,
@@ -92,8 +96,6 @@ def build(verbose: bool = False) -> str:
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)
-    if verbose:
-        print(f"built {out}")
     return out
 
 

@@ -29,9 +29,11 @@ namespace {
 
 enum Kind { kForward = 0, kBackwardData = 1, kBackwardWeights = 2 };
 
+// The engine and the plans live until the process ends and are never destroyed, so no
+// primitive outlives its engine in the static destructors at exit.
 dnnl::engine& engine() {
-  static dnnl::engine e(dnnl::engine::kind::cpu, 0);
-  return e;
+  static dnnl::engine* e = new dnnl::engine(dnnl::engine::kind::cpu, 0);
+  return *e;
 }
 
 struct Key {
@@ -70,12 +72,16 @@ struct Plan {
 };
 
 std::mutex plan_mu, exec_mu;
-std::map<Key, std::unique_ptr<Plan>> plans;
+
+std::map<Key, std::unique_ptr<Plan>>& plans() {
+  static auto* m = new std::map<Key, std::unique_ptr<Plan>>();
+  return *m;
+}
 
 Plan* plan_for(const Key& k) {
   std::lock_guard<std::mutex> lock(plan_mu);
-  auto it = plans.find(k);
-  if (it != plans.end()) return it->second.get();
+  auto it = plans().find(k);
+  if (it != plans().end()) return it->second.get();
   Geometry g = geometry(k);
   auto& e = engine();
   auto p = std::make_unique<Plan>();
@@ -118,7 +124,7 @@ Plan* plan_for(const Key& k) {
       p->wts_in = std::make_unique<dnnl::reorder>(
           dnnl::reorder::primitive_desc(e, p->user_wts, e, p->prim_wts));
   }
-  return plans.emplace(k, std::move(p)).first->second.get();
+  return plans().emplace(k, std::move(p)).first->second.get();
 }
 
 // x: [N, D, H, W, C] (the forward's input), w: [KD, KH, KW, C, O].
