@@ -189,3 +189,11 @@ def test_auto_picks_onednn_on_one_cpu_device_only():
     # this test session has two CPU devices (conftest.py).
     assert jax.device_count() == 2
     assert L.resolve_impl("auto") == "fast" and L.conv2d_fn("auto") is None
+
+
+def test_model_config_names_a_bad_conv2d_impl():
+    from stereodiff_jax.models.stereodiffuer import ModelConfig
+
+    with pytest.raises(ValueError, match="conv2d_impl must be"):
+        ModelConfig(conv2d_impl="cudnn")
+    assert ModelConfig(conv2d_impl="onednn").conv2d_impl == "onednn"
