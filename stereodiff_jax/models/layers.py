@@ -39,6 +39,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from stereodiff_jax import onednn
+
 IMPLS = ("fast", "lax", "onednn")
 
 # GwcNet's initialisation: normal with He variance computed on the fan-out.
@@ -55,8 +57,6 @@ def resolve_impl(impl: str) -> str:
     if impl == "auto":
         if jax.default_backend() != "cpu":
             return "lax"
-        from stereodiff_jax import onednn
-
         return "onednn" if onednn.preferred() else "fast"
     if impl not in IMPLS:
         raise ValueError(f"conv3d_impl must be 'auto' or one of {IMPLS}, got {impl!r}")
@@ -84,8 +84,6 @@ def _check_impl(impl: str) -> None:
     if impl not in IMPLS:
         raise ValueError(f"conv3d_impl must be one of {IMPLS}, got {impl!r}")
     if impl == "onednn":
-        from stereodiff_jax import onednn
-
         onednn.require()
 
 
@@ -97,14 +95,10 @@ def conv2d_fn(impl: str):
     None (XLA's own) for "xla", oneDNN's adapter for "onednn" (float32, undilated convs;
     others fall back to lax inside it); "auto" is "onednn" where `onednn.preferred()`."""
     if impl == "auto":
-        from stereodiff_jax import onednn
-
         impl = "onednn" if onednn.preferred() else "xla"
     if impl == "xla":
         return None
     if impl == "onednn":
-        from stereodiff_jax import onednn
-
         onednn.require()
         return onednn.conv_general_dilated
     raise ValueError(f"conv2d_impl must be one of {CONV2D_IMPLS}, got {impl!r}")
@@ -195,8 +189,6 @@ def conv3d_s1(x: jax.Array, k: jax.Array, impl: str = "fast") -> jax.Array:
         return lax.conv_general_dilated(x, k, (1, 1, 1), [(p, p)] * 3, dimension_numbers=_DN3,
                                         precision=lax.Precision.HIGHEST)
     if impl == "onednn" and _onednn_dtype_ok(x, k):
-        from stereodiff_jax import onednn
-
         return onednn.conv(x, k, (1, 1, 1), (p, p, p))
     if k.shape[-1] <= SMALL_COUT:
         return _conv3d_s1_small_out(x, k)
@@ -256,8 +248,6 @@ def conv3d_s2(x: jax.Array, k: jax.Array, impl: str = "fast") -> jax.Array:
     if impl == "lax":
         return _conv3d_s2_lax(x, k)
     if impl == "onednn" and _onednn_dtype_ok(x, k):
-        from stereodiff_jax import onednn
-
         return onednn.conv(x, k, (2, 2, 2), (1, 1, 1))
     return _conv3d_s2_hybrid(x, k)
 
@@ -288,8 +278,6 @@ def conv_transpose3d_s2(x: jax.Array, k: jax.Array, impl: str = "fast") -> jax.A
     if impl == "lax":
         return _conv_transpose3d_lax(x, k)
     if impl == "onednn" and _onednn_dtype_ok(x, k):
-        from stereodiff_jax import onednn
-
         return onednn.conv_transpose_s2(x, k)
     return _conv_transpose3d_phase(x, k)
 
