@@ -242,7 +242,8 @@ def _hlo_index(hlo_text: str):
 
     inst, comps, cur = {}, {}, None
     head = re.compile(r"^(?:ENTRY )?%?([\w.\-]+) .*\{\s*$")
-    line_re = re.compile(r"^\s*(?:ROOT )?%?([\w.\-]+) = [^ ]+ ([\w\-]+)\(")
+    # The type is one shape or a tuple of them (multi-output custom calls, fusions).
+    line_re = re.compile(r"^\s*(?:ROOT )?%?([\w.\-]+) = (?:\([^=]*?\)|[^ ]+) ([\w\-]+)\(")
     for line in hlo_text.splitlines():
         m = head.match(line)
         if m and "=" not in line.split("{")[0]:
@@ -253,6 +254,9 @@ def _hlo_index(hlo_text: str):
         if not m:
             continue
         name, opcode = m.group(1), m.group(2)
+        target = re.search(r'custom_call_target="([^"]*)"', line)
+        if opcode == "custom-call" and target:  # the oneDNN extension's calls, by target
+            opcode = f"custom-call:{target.group(1)}"
         meta = re.search(r'op_name="([^"]*)"', line)
         calls = re.search(r"calls=%?([\w.\-]+)", line)
         inst[name] = (opcode, meta.group(1) if meta else "", calls.group(1) if calls else None)
@@ -271,6 +275,13 @@ def _family(name: str, inst, comps) -> str:
     metas = [m for _, m, _ in body if m] + [meta]
     core = next((m for o, m, _ in body if o in ("convolution", "dot") and m), meta)
     bwd = " [backward]" if any("transpose(" in m for m in metas) else ""
+    native = {o.split(":", 1)[1] for o in ops if o.startswith("custom-call:Sd")}
+    if native:
+        kind = "GroupNorm" if any("GroupNorm" in t for t in native) else "convs"
+        pas = "backward" if any("Backward" in t for t in native) else "forward"
+        where = "2-D" if "/features/" in meta else "3-D"
+        return (f"native GroupNorm {pas}" if kind == "GroupNorm"
+                else f"oneDNN {where} convs {pas}")
     if "convolution" in ops or ("dot" in ops and "/gamma" in core):
         if "/features/" in core:
             return "2-D convs (feature extractor)" + bwd

@@ -100,6 +100,9 @@ def get_config() -> ml_collections.ConfigDict:
     t.loss_weights = (0.5, 0.7, 1.0)  # eta_k, coarsest to finest
     t.init_loss = "mse"  # penalty of the initial terms: "mse" (paper) or "smooth_l1"
     t.refine_loss = "mse"  # penalty of the refined terms: "mse" (paper) or "smooth_l1"
+    # Ours (issue 7): the refined terms weight the ground truth's edge-region pixels 1 + w
+    # (metrics.edge_region_masks); the paper's loss is unweighted (0).
+    t.refine_edge_weight = 0.0
     t.adam_b1 = 0.9
     t.adam_b2 = 0.999
     t.checkpoint_every_steps = 2000

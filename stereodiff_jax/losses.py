@@ -12,6 +12,8 @@ from typing import Optional, Sequence
 import jax
 import jax.numpy as jnp
 
+from stereodiff_jax.metrics import edge_region_masks
+
 
 def training_valid_mask(gt: jax.Array, max_disp: float, valid=None) -> jax.Array:
     """0 < gt < D (and finite, and the dataset's own mask when given)."""
@@ -26,11 +28,14 @@ def masked_mse(pred: jax.Array, gt: jax.Array, valid: jax.Array) -> jax.Array:
     return masked_loss(pred, gt, valid, "mse")
 
 
-def masked_loss(pred: jax.Array, gt: jax.Array, valid: jax.Array, kind: str = "mse") -> jax.Array:
+def masked_loss(pred: jax.Array, gt: jax.Array, valid: jax.Array, kind: str = "mse",
+                pixel_weight: Optional[jax.Array] = None) -> jax.Array:
     """Mean over valid pixels of (e)^2 ("mse", the paper) or smooth L1 with beta = 1 px
     ("smooth_l1": 0.5 e^2 for |e| < 1, |e| - 0.5 beyond, as PSMNet / GwcNet train); 0 when no
-    pixel is valid."""
+    pixel is valid. With `pixel_weight` (>= 0, gt's shape) the weighted mean."""
     v = valid.astype(pred.dtype)
+    if pixel_weight is not None:
+        v = v * pixel_weight.astype(pred.dtype)
     diff = jnp.where(valid, pred - jnp.where(valid, gt, 0.0), 0.0)
     if kind == "mse":
         per = diff**2
@@ -39,7 +44,7 @@ def masked_loss(pred: jax.Array, gt: jax.Array, valid: jax.Array, kind: str = "m
         per = jnp.where(a < 1.0, 0.5 * diff**2, a - 0.5)
     else:
         raise ValueError(f"loss must be 'mse' or 'smooth_l1', got {kind!r}")
-    return jnp.sum(v * per) / jnp.maximum(jnp.sum(v), 1.0)
+    return jnp.sum(v * per) / jnp.maximum(jnp.sum(v), 1e-6 if pixel_weight is not None else 1.0)
 
 
 def stereodiffuer_loss(
@@ -53,6 +58,7 @@ def stereodiffuer_loss(
     init_loss: str = "mse",
     refine_loss: str = "mse",
     update_weights: Optional[Sequence[float]] = None,
+    refine_edge_weight: float = 0.0,
 ) -> tuple[jax.Array, dict]:
     """The weighted multi-scale MSE.
 
@@ -66,6 +72,9 @@ def stereodiffuer_loss(
         ("mse", the paper's, or "smooth_l1"; see `masked_loss`).
       update_weights: for refiners with several updates (ConvGRU): disp_ref is then
         [T, len(refine_scales), B, H, W] and each refined term is sum_t w_t loss(update t).
+      refine_edge_weight: w >= 0; the refined terms weight the pixels of the ground truth's
+        edge region (metrics.edge_region_masks) 1 + w and the others 1 (ours, issue 7: the
+        paper's loss is unweighted, w = 0).
 
     Returns:
       (loss, {"init_k": mse, "ref_k": mse, ...}).
@@ -81,13 +90,19 @@ def stereodiffuer_loss(
                          f"update weights")
     if disp_ref.shape[1] != len(refine_scales):
         raise ValueError(f"disp_ref has {disp_ref.shape[1]} maps for scales {refine_scales}")
+    if refine_edge_weight < 0:
+        raise ValueError(f"refine_edge_weight must be >= 0, got {refine_edge_weight}")
+    pix_w = None
+    if refine_edge_weight:
+        edge, _ = edge_region_masks(gt, max_disp=None)
+        pix_w = 1.0 + refine_edge_weight * edge.astype(jnp.float32)
     terms = {}
     total = 0.0
     for k in range(K):
         terms[f"init_{k}"] = masked_loss(disp_init[k], gt, valid, init_loss)
         total = total + weights[k] * terms[f"init_{k}"]
     for row, k in enumerate(refine_scales):
-        terms[f"ref_{k}"] = sum(float(u) * masked_loss(disp_ref[t, row], gt, valid, refine_loss)
+        terms[f"ref_{k}"] = sum(float(u) * masked_loss(disp_ref[t, row], gt, valid, refine_loss, pix_w)
                                 for t, u in enumerate(update_weights))
         total = total + weights[k] * terms[f"ref_{k}"]
     return total, terms

@@ -61,6 +61,7 @@ class StepSettings:
     loss_weights: tuple = (0.5, 0.7, 1.0)
     init_loss: str = "mse"
     refine_loss: str = "mse"
+    refine_edge_weight: float = 0.0
     ema_decay: float = 0.0
     sampler_indices: tuple = ()
     sampler_index_fraction: float = 0.0
@@ -93,6 +94,9 @@ class StepSettings:
         for field in ("init_loss", "refine_loss"):
             if t.get(field, "mse") not in LOSSES:
                 raise ValueError(f"train.{field} must be one of {LOSSES}, got {t.get(field)!r}")
+        edge_w = float(t.get("refine_edge_weight", 0.0))
+        if edge_w < 0:
+            raise ValueError(f"train.refine_edge_weight must be >= 0, got {edge_w}")
         decay = float(t.get("ema_decay", 0.0))
         if not 0.0 <= decay < 1.0:
             raise ValueError(f"train.ema_decay must be in [0, 1), got {decay}")
@@ -112,6 +116,7 @@ class StepSettings:
                    loss_weights=weights,
                    init_loss=str(t.get("init_loss", "mse")),
                    refine_loss=str(t.get("refine_loss", "mse")),
+                   refine_edge_weight=edge_w,
                    ema_decay=decay,
                    sampler_indices=tuple(int(j) for j in sampler_idx),
                    sampler_index_fraction=frac,
@@ -367,7 +372,8 @@ def compute_loss(params, batch_stats, batch, key, settings: StepSettings, train:
 
     loss, terms = stereodiffuer_loss(out.disp_init, d_ref, gt, valid, refine_scales=ks,
                                      weights=settings.loss_weights, init_loss=settings.init_loss,
-                                     refine_loss=settings.refine_loss)
+                                     refine_loss=settings.refine_loss,
+                                     refine_edge_weight=settings.refine_edge_weight)
     return loss, (_metrics(loss, terms, out.disp_init, d_ref, gt, valid, ks,
                            "epe_ref_teacher_forced"), new_stats)
 
@@ -407,7 +413,8 @@ def _refiner_loss(model, variables, out, cond, gt, valid, settings, new_stats):
         weights = update_weights(T) if cfg.refinement == "convgru" else (1.0,)
     loss, terms = stereodiffuer_loss(out.disp_init, d_ref, gt, valid, refine_scales=ks,
                                      weights=settings.loss_weights, init_loss=settings.init_loss,
-                                     refine_loss=settings.refine_loss, update_weights=weights)
+                                     refine_loss=settings.refine_loss, update_weights=weights,
+                                     refine_edge_weight=settings.refine_edge_weight)
     # the last update is the operator's output
     return loss, (_metrics(loss, terms, out.disp_init, d_ref[-1], gt, valid, ks, "epe_ref"),
                   new_stats)

@@ -100,3 +100,27 @@ def test_ema_update_with_warmed_up_decay():
     # late: d = decay
     np.testing.assert_allclose(step_lib.ema_update(ema, params, 10**6, 0.99)["w"], [0.1, 1.0],
                                rtol=1e-5)
+
+
+def test_refine_edge_weight_hand_computed():
+    # gt [1, 3, 4]: a 10 -> 20 step between columns 1 and 2. Seeds are the pixels whose right
+    # or lower neighbour differs by > 1 px (column 1, rows 0-1: the last row is never a seed);
+    # dilated 3x3, the edge region is columns 0-2 of every row, column 3 is non-edge.
+    gt = jnp.array([[[10.0, 10.0, 20.0, 20.0]] * 3])
+    valid = training_valid_mask(gt, 192)
+    init = gt[None]
+    ref = (gt + jnp.array([2.0, 2.0, 2.0, 1.0]))[None]  # edge errors 2 px, non-edge 1 px
+    _, plain = stereodiffuer_loss(init, ref, gt, valid, weights=(1.0,), refine_scales=(0,))
+    assert float(plain["ref_0"]) == pytest.approx((9 * 4 + 3 * 1) / 12)
+    # w = 3: edge pixels count 4 times -> (36 * 4 + 3) / (9 * 4 + 3)
+    _, wtd = stereodiffuer_loss(init, ref, gt, valid, weights=(1.0,), refine_scales=(0,),
+                                refine_edge_weight=3.0)
+    assert float(wtd["ref_0"]) == pytest.approx((36 * 4 + 3) / 39)
+    assert float(wtd["init_0"]) == 0.0  # the initial terms are never weighted
+    with pytest.raises(ValueError, match="refine_edge_weight"):
+        stereodiffuer_loss(init, ref, gt, valid, weights=(1.0,), refine_scales=(0,),
+                           refine_edge_weight=-1.0)
+    c = default.get_config()
+    c.train.refine_edge_weight = -0.5
+    with pytest.raises(ValueError, match="train.refine_edge_weight"):
+        step_lib.StepSettings.from_config(c)
