@@ -34,11 +34,9 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-_NATIVE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "native")
-_SOURCES = tuple(os.path.join(_NATIVE, f) for f in ("onednn_conv.cc", "group_norm.cc"))
+_SOURCE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "native", "onednn_conv.cc")
 _TARGETS = {"forward": "SdConvForward", "backward_data": "SdConvBackwardData",
-            "backward_weights": "SdConvBackwardWeights",
-            "gn_forward": "SdGroupNormForward", "gn_backward": "SdGroupNormBackward"}
+            "backward_weights": "SdConvBackwardWeights"}
 _LIBNAME = "libdnnl.so.3"
 _state: dict = {}
 
@@ -73,17 +71,12 @@ def build(verbose: bool = True) -> str:
     jax_inc = jax.ffi.include_dir()
     cxx = os.environ.get("CXX", "g++")
     if shutil.which(cxx) is None:
-        raise RuntimeError(f"no C++ compiler {cxx!r} on PATH (set CXX) to build {_SOURCES}")
-    src = b""
-    for path in _SOURCES:
-        with open(path, "rb") as f:
-            src += f.read()
+        raise RuntimeError(f"no C++ compiler {cxx!r} on PATH (set CXX) to build {_SOURCE}")
+    with open(_SOURCE, "rb") as f:
+        src = f.read()
     libfile = os.path.realpath(os.path.join(lib, _LIBNAME))
-    # -fopenmp: group_norm.cc's loops share libdnnl's libgomp (the system one), so one pool.
-    flags = ["-O3", "-std=c++17", "-shared", "-fPIC", "-fopenmp", "-w"]
     h = hashlib.sha256(src + jax.__version__.encode() + jax_inc.encode() + libfile.encode()
-                       + str(os.path.getsize(libfile)).encode()
-                       + " ".join(flags).encode()).hexdigest()[:16]
+                       + str(os.path.getsize(libfile)).encode()).hexdigest()[:16]
     out = os.path.join(_cache_dir(), f"sd_onednn_conv-{h}.so")
     if os.path.exists(out):
         return out
@@ -93,12 +86,12 @@ def build(verbose: bool = True) -> str:
               flush=True)
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=_cache_dir())
     os.close(fd)
-    cmd = [cxx, *flags, "-I", jax_inc, "-I", inc, *_SOURCES, "-o", tmp, "-L", lib,
-           f"-l:{_LIBNAME}", f"-Wl,-rpath,{lib}"]
+    cmd = [cxx, "-O2", "-std=c++17", "-shared", "-fPIC", "-w", "-I", jax_inc, "-I", inc,
+           _SOURCE, "-o", tmp, "-L", lib, f"-l:{_LIBNAME}", f"-Wl,-rpath,{lib}"]
     try:
         r = subprocess.run(cmd, capture_output=True, text=True)
         if r.returncode != 0:
-            raise RuntimeError(f"building {_SOURCES} failed ({' '.join(cmd)}):\n{r.stderr[-4000:]}")
+            raise RuntimeError(f"building {_SOURCE} failed ({' '.join(cmd)}):\n{r.stderr[-4000:]}")
         os.replace(tmp, out)  # atomic: a concurrent build writes the same bytes
     finally:
         if os.path.exists(tmp):
@@ -278,44 +271,3 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None,
     if lax_out != out[2:4] or min(lo) < 0 or min(want_hi) < 0:
         return fallback()
     return conv(lhs[:, None], rhs[None], (1,) + strides, (0,) + lo)[:, 0]
-
-
-@functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4))
-def group_norm(x: jax.Array, scale: jax.Array, bias: jax.Array, groups: int,
-               epsilon: float) -> jax.Array:
-    """GroupNorm of float32 x [B, ..., C] (groups of C / groups adjacent channels, each
-    normalised over the middle axes and its channels) by the extension's loops:
-    `layers.group_norm`'s result and gradients, in two passes over x each way."""
-    return _gn_forward(x, scale, bias, groups, epsilon)[0]
-
-
-def _gn_forward(x, scale, bias, groups, epsilon):
-    if x.dtype != jnp.float32 or scale.dtype != jnp.float32 or bias.dtype != jnp.float32:
-        raise TypeError(f"the native GroupNorm is float32 only, got {x.dtype}, {scale.dtype}, "
-                        f"{bias.dtype}")
-    C = x.shape[-1]
-    if x.ndim < 2 or scale.shape != (C,) or bias.shape != (C,) or C % groups:
-        raise ValueError(f"expected x [B, ..., C] with C divisible by groups={groups} and "
-                         f"scale, bias [C], got {x.shape}, {scale.shape}, {bias.shape}")
-    stat = jax.ShapeDtypeStruct((x.shape[0], groups), jnp.float32)
-    y, mean, rstd = jax.ffi.ffi_call(
-        _TARGETS["gn_forward"], (jax.ShapeDtypeStruct(x.shape, jnp.float32), stat, stat),
-        vmap_method="sequential")(x, scale, bias, groups=np.int64(groups),
-                                  eps=np.float32(epsilon))
-    return y, (x, mean, rstd, scale)
-
-
-def _gn_fwd(x, scale, bias, groups, epsilon):
-    return _gn_forward(x, scale, bias, groups, epsilon)
-
-
-def _gn_bwd(groups, epsilon, res, g):
-    x, mean, rstd, scale = res
-    vec = jax.ShapeDtypeStruct(scale.shape, jnp.float32)
-    return tuple(jax.ffi.ffi_call(
-        _TARGETS["gn_backward"], (jax.ShapeDtypeStruct(x.shape, jnp.float32), vec, vec),
-        vmap_method="sequential")(x, g.astype(jnp.float32), mean, rstd, scale,
-                                  groups=np.int64(groups)))
-
-
-group_norm.defvjp(_gn_fwd, _gn_bwd)

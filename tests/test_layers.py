@@ -155,12 +155,12 @@ def test_package_xla_cpu_flags_respect_the_user():
 def test_groupnorm_matches_flax_values_and_gradients():
     import flax.linen as nn
 
-    from stereodiff_jax.models.layers import GroupNormF32
+    from stereodiff_jax.models.layers import _GroupNormF32
 
     x = jax.random.normal(jax.random.PRNGKey(0), (2, 3, 5, 7, 8)) * 2.0 + 0.5
     C = x.shape[-1]
     p = {"scale": jnp.linspace(0.5, 2.0, C), "bias": jnp.linspace(-1, 1, C)}
-    ours = GroupNormF32(4)
+    ours = _GroupNormF32(4)
     ref = nn.GroupNorm(4, epsilon=1e-5, use_fast_variance=False)
     assert (jax.tree_util.tree_structure(ours.init(jax.random.PRNGKey(1), x))
             == jax.tree_util.tree_structure(ref.init(jax.random.PRNGKey(1), x)))

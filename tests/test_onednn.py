@@ -163,12 +163,8 @@ def test_feature_extractor_and_unet_on_onednn_match_xla():
 
     np.testing.assert_allclose(loss(vu, "onednn"), loss(vu, "xla"), rtol=1e-5)
     g, g_ref = jax.grad(loss)(vu, "onednn"), jax.grad(loss)(vu, "xla")
-    # On oneDNN the GroupNorms are the native ones too (Flax's computes E[x^2] - E[x]^2):
-    # float32 rounding relative to each gradient's scale.
     for a, b in zip(jax.tree_util.tree_leaves(g), jax.tree_util.tree_leaves(g_ref)):
-        np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-5 * float(jnp.abs(b).max()))
-    hlo = jax.jit(lambda p: loss(p, "onednn")).lower(vu).as_text()
-    assert "SdGroupNormForward" in hlo
+        np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-4)
     with pytest.raises(ValueError, match="conv2d_impl"):
         ConditionalUNet(**un, conv2d_impl="cudnn").init(jax.random.PRNGKey(1), y, j, cond)
 
@@ -201,62 +197,3 @@ def test_model_config_names_a_bad_conv2d_impl():
     with pytest.raises(ValueError, match="conv2d_impl must be"):
         ModelConfig(conv2d_impl="cudnn")
     assert ModelConfig(conv2d_impl="onednn").conv2d_impl == "onednn"
-
-
-def _numpy_group_norm(x, scale, bias, groups, eps):
-    x = np.asarray(x, np.float64)
-    B, C = x.shape[0], x.shape[-1]
-    xr = x.reshape(B, -1, groups, C // groups)
-    mean = xr.mean(axis=(1, 3), keepdims=True)
-    var = ((xr - mean) ** 2).mean(axis=(1, 3), keepdims=True)
-    return ((xr - mean) / np.sqrt(var + eps)).reshape(x.shape) * scale + bias
-
-
-@pytest.mark.parametrize("shape,groups,offset", [
-    ((2, 3, 5, 7, 16), 4, 0.0),   # a 3-D volume
-    ((2, 9, 11, 8), 2, 0.0),      # a 2-D feature map
-    ((1, 300, 12), 1, 0.0),       # one group; more rows than a summation block
-    ((2, 4, 6, 8), 8, 1e3),       # one channel per group, mean far from zero
-])
-def test_native_group_norm_matches_numpy_and_xla_gradients(shape, groups, offset):
-    C = shape[-1]
-    x = jnp.asarray((RNG.normal(size=shape) * 2.0 + offset).astype(np.float32))
-    scale = jnp.asarray(RNG.normal(1.0, 0.3, C).astype(np.float32))
-    bias = jnp.asarray(RNG.normal(0.0, 0.3, C).astype(np.float32))
-    ct = jnp.asarray(RNG.normal(size=shape).astype(np.float32))
-    y = jax.jit(onednn.group_norm, static_argnums=(3, 4))(x, scale, bias, groups, 1e-5)
-    np.testing.assert_allclose(y, _numpy_group_norm(x, scale, bias, groups, 1e-5),
-                               rtol=1e-4, atol=1e-4)
-
-    def grads(fn):
-        return jax.jit(jax.grad(lambda x, s, b, c: jnp.sum(fn(x, s, b, groups, 1e-5) * c),
-                                argnums=(0, 1, 2)))(x, scale, bias, ct)
-
-    for a, b in zip(grads(onednn.group_norm), grads(L.group_norm)):
-        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4 * float(jnp.abs(b).max()))
-
-
-def test_native_group_norm_bad_inputs_are_named():
-    x = jnp.ones((1, 4, 6), jnp.float32)
-    with pytest.raises(TypeError, match="float32 only"):
-        onednn.group_norm(x.astype(jnp.bfloat16), jnp.ones(6), jnp.zeros(6), 2, 1e-5)
-    with pytest.raises(ValueError, match="divisible by groups=4"):
-        onednn.group_norm(x, jnp.ones(6), jnp.zeros(6), 4, 1e-5)
-
-
-def test_norm_follows_its_convolution_form():
-    """Norm(kind="group") after an "onednn" convolution runs the native loops, after any
-    other form XLA's; the parameters and the function are the same."""
-    x = jnp.asarray(RNG.normal(size=(2, 3, 4, 5, 8)).astype(np.float32))
-    v = L.Norm("group", impl="onednn").init(jax.random.PRNGKey(0), x, True)
-    v = jax.tree_util.tree_map(lambda p: p + 0.1, v)
-    outs = {}
-    for impl in ("onednn", "fast", "xla"):
-        f = jax.jit(lambda v, x, i=impl: L.Norm("group", impl=i).apply(v, x, True))
-        assert ("SdGroupNormForward" in f.lower(v, x).as_text()) == (impl == "onednn")
-        outs[impl] = f(v, x)
-    np.testing.assert_allclose(outs["onednn"], outs["xla"], rtol=1e-5, atol=1e-5)
-    # BatchNorm keeps its own equations whatever the form.
-    hlo = jax.jit(lambda x: L.Norm("batch", impl="onednn").init_with_output(
-        jax.random.PRNGKey(0), x, True)[0]).lower(x).as_text()
-    assert "SdGroupNorm" not in hlo

@@ -34,11 +34,11 @@ class Hourglass(nn.Module):
         d = ConvBN3D(4 * c, 3, 2, impl=im, norm=n, dtype=dt, remat=rm, name="conv3")(b, train)
         e = ConvBN3D(4 * c, 3, 1, impl=im, norm=n, dtype=dt, remat=rm, name="conv4")(d, train)
         up1 = Conv3D(2 * c, 3, 2, transpose=True, impl=im, dtype=dt, name="conv5")(e)
-        f = nn.relu(Norm(n, rm, im, name="conv5_norm")(up1, train)
+        f = nn.relu(Norm(n, rm, name="conv5_norm")(up1, train)
                     + ConvBN3D(2 * c, 1, relu=False, impl=im, norm=n, dtype=dt, remat=rm,
                                name="redir2")(b, train))
         up2 = Conv3D(c, 3, 2, transpose=True, impl=im, dtype=dt, name="conv6")(f)
-        return nn.relu(Norm(n, rm, im, name="conv6_norm")(up2, train)
+        return nn.relu(Norm(n, rm, name="conv6_norm")(up2, train)
                        + ConvBN3D(c, 1, relu=False, impl=im, norm=n, dtype=dt, remat=rm,
                                   name="redir1")(x, train))
 

@@ -104,12 +104,6 @@ def conv2d_fn(impl: str):
     raise ValueError(f"conv2d_impl must be one of {CONV2D_IMPLS}, got {impl!r}")
 
 
-def native_kernels(impl: str) -> bool:
-    """Whether a conv3d or conv2d impl name means the native extension: "onednn", or "auto"
-    where `onednn.preferred()`."""
-    return onednn.preferred() if impl == "auto" else impl == "onednn"
-
-
 def _onednn_dtype_ok(x, k) -> bool:
     """oneDNN's form is float32 only: other compute dtypes take the "fast" form."""
     return x.dtype == jnp.float32 and k.dtype == jnp.float32
@@ -498,14 +492,13 @@ def _gn_bwd(groups, epsilon, res, g):
 group_norm.defvjp(_gn_fwd, _gn_bwd)
 
 
-class GroupNormF32(nn.Module):
+class _GroupNormF32(nn.Module):
     """GroupNorm computed in float32 (two-pass variance: E[x^2] - E[x]^2 loses the digits a
     1-vs-2-device check needs), returned in x's dtype. The variables of Flax's nn.GroupNorm
     (params scale / bias); computed by `group_norm`."""
 
     num_groups: int
     epsilon: float = 1e-5
-    native: bool = False  # the extension's loops (onednn.group_norm) where shapes are static
 
     @nn.compact
     def __call__(self, x):
@@ -515,9 +508,7 @@ class GroupNormF32(nn.Module):
         scale = self.param("scale", nn.initializers.ones, (C,), jnp.float32)
         bias = self.param("bias", nn.initializers.zeros, (C,), jnp.float32)
         xf = x.astype(jnp.float32)
-        if self.native and _static_shape(x):
-            y = onednn.group_norm(xf, scale, bias, self.num_groups, self.epsilon)
-        elif _static_shape(x, batch=False):
+        if _static_shape(x, batch=False):
             y = group_norm(xf, scale, bias, self.num_groups, self.epsilon)
         else:  # symbolic H / W (jax.export of an any-size predict): the plain equations
             G = self.num_groups
@@ -554,11 +545,6 @@ class Norm(nn.Module):
     # Recompute the normalisation in the backward pass: autodiff otherwise keeps its float32
     # temporaries (x - mean, its square), two to four times the bytes of a bfloat16 x.
     remat: bool = False
-    # The convolution form of the layer it follows (a conv3d or conv2d impl name): where that
-    # is the native extension's ("onednn", or "auto" resolving to it), GroupNorm runs on the
-    # extension's loops too (issue 12: XLA:CPU's per-group reductions were the small
-    # config's largest non-convolution cost). Same parameters and results either way.
-    impl: str = "xla"
 
     @nn.compact
     def __call__(self, x, train: bool):
@@ -569,9 +555,8 @@ class Norm(nn.Module):
             cls = nn.remat(_BatchNormF32) if self.remat else _BatchNormF32
             return cls(not train, name="bn")(x)
         if self.kind == "group":
-            cls = nn.remat(GroupNormF32) if self.remat else GroupNormF32
-            return cls(group_count(x.shape[-1]), native=native_kernels(self.impl),
-                       name="gn")(x)
+            cls = nn.remat(_GroupNormF32) if self.remat else _GroupNormF32
+            return cls(group_count(x.shape[-1]), name="gn")(x)
         raise ValueError(f"model.norm must be one of {NORMS}, got {self.kind!r}")
 
 
@@ -592,7 +577,7 @@ class ConvBN3D(nn.Module):
     def __call__(self, x, train: bool):
         x = Conv3D(self.features, self.kernel_size, self.strides, self.transpose, impl=self.impl,
                    dtype=self.dtype, name="conv")(x)
-        x = Norm(self.norm, self.remat, self.impl, name="norm")(x, train)
+        x = Norm(self.norm, self.remat, name="norm")(x, train)
         return nn.relu(x) if self.relu else x
 
 
@@ -616,7 +601,7 @@ class ConvBN2D(nn.Module):
                     padding=((pad, pad), (pad, pad)), kernel_dilation=self.dilation,
                     use_bias=False, kernel_init=he_fan_out, dtype=self.dtype,
                     conv_general_dilated=conv2d_fn(self.conv2d_impl), name="conv")(x)
-        x = Norm(self.norm, self.remat, self.conv2d_impl, name="norm")(x, train)
+        x = Norm(self.norm, self.remat, name="norm")(x, train)
         return nn.relu(x) if self.relu else x
 
 

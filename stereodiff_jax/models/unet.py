@@ -17,8 +17,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from stereodiff_jax.models.layers import (GroupNormF32, checkpoint_policy, conv2d_fn,
-                                          native_kernels)
+from stereodiff_jax.models.layers import checkpoint_policy, conv2d_fn
 
 
 def timestep_embedding(j: jax.Array, dim: int) -> jax.Array:
@@ -31,17 +30,6 @@ def timestep_embedding(j: jax.Array, dim: int) -> jax.Array:
     return jnp.concatenate([jnp.sin(args), jnp.cos(args)], axis=-1)
 
 
-def group_norm(groups: int, dtype, conv2d_impl: str, name: str):
-    """The U-Net's GroupNorm (Flax's nn.GroupNorm, epsilon 1e-6): with the native extension's
-    convolutions (`conv2d_impl` "onednn", or "auto" resolving to it) the extension's loops
-    compute it (layers.GroupNormF32, the same parameters), else Flax's own. Statistics are
-    float32 either way; the output is in `dtype`."""
-    if native_kernels(conv2d_impl):
-        norm = GroupNormF32(groups, epsilon=1e-6, native=True, name=name)
-        return lambda x: norm(x).astype(dtype)
-    return nn.GroupNorm(groups, dtype=dtype, name=name)
-
-
 class ResBlock(nn.Module):
     channels: int
     groups: int
@@ -51,13 +39,14 @@ class ResBlock(nn.Module):
     @nn.compact
     def __call__(self, x, emb):
         dt, cf = self.dtype, conv2d_fn(self.conv2d_impl)
+        # GroupNorm computes its statistics in float32 whatever dt is (Flax's _compute_stats).
         h = nn.Conv(self.channels, (3, 3), padding="SAME", dtype=dt, conv_general_dilated=cf,
                     name="conv1")(
-            nn.swish(group_norm(self.groups, dt, self.conv2d_impl, "norm1")(x)))
+            nn.swish(nn.GroupNorm(self.groups, dtype=dt, name="norm1")(x)))
         h = h + nn.Dense(self.channels, dtype=dt, name="emb")(nn.swish(emb))[:, None, None, :]
         h = nn.Conv(self.channels, (3, 3), padding="SAME", dtype=dt, conv_general_dilated=cf,
                     name="conv2")(
-            nn.swish(group_norm(self.groups, dt, self.conv2d_impl, "norm2")(h)))
+            nn.swish(nn.GroupNorm(self.groups, dtype=dt, name="norm2")(h)))
         if x.shape[-1] != self.channels:
             x = nn.Conv(self.channels, (1, 1), dtype=dt, conv_general_dilated=cf, name="skip")(x)
         return x + h
@@ -74,7 +63,7 @@ class SelfAttention(nn.Module):
     def __call__(self, x):
         B, H, W, C = x.shape
         dt, cf = self.dtype, conv2d_fn(self.conv2d_impl)
-        h = group_norm(self.groups, dt, self.conv2d_impl, "norm")(x)
+        h = nn.GroupNorm(self.groups, dtype=dt, name="norm")(x)
         qkv = nn.Conv(3 * C, (1, 1), dtype=dt, conv_general_dilated=cf, name="qkv")(h)
         qkv = qkv.reshape(B, H * W, 3, C)
         q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
@@ -146,7 +135,7 @@ class ConditionalUNet(nn.Module):
                 hcur = jax.image.resize(hcur, (n_, 2 * hh, 2 * ww, cc), method="nearest")
                 hcur = nn.Conv(cc, (3, 3), padding="SAME", dtype=dt, conv_general_dilated=cf,
                                name=f"upsample{li}")(hcur)
-        hcur = nn.swish(group_norm(self.groups, dt, self.conv2d_impl, "out_norm")(hcur))
+        hcur = nn.swish(nn.GroupNorm(self.groups, dtype=dt, name="out_norm")(hcur))
         # Float32 island: the one-channel output is y0_hat, the sampler's float32 state.
         out = nn.Conv(1, (3, 3), padding="SAME", kernel_init=nn.initializers.zeros,
                       dtype=jnp.float32, conv_general_dilated=cf, name="out")(hcur)

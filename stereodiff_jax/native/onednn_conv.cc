@@ -21,16 +21,6 @@
 #include "xla/ffi/api/ffi.h"
 
 namespace ffi = xla::ffi;
-
-namespace stereodiff {
-// Held by every custom call of this library (convolutions here, group_norm.cc's): each runs
-// one OpenMP team over all cores, and two teams at once would oversubscribe them.
-std::mutex& exec_mutex() {
-  static auto* m = new std::mutex();
-  return *m;
-}
-}  // namespace stereodiff
-
 using tag = dnnl::memory::format_tag;
 using dt = dnnl::memory::data_type;
 using dims = dnnl::memory::dims;
@@ -81,7 +71,7 @@ struct Plan {
   dnnl::memory scratch, wts_buf;
 };
 
-std::mutex plan_mu;
+std::mutex plan_mu, exec_mu;
 
 std::map<Key, std::unique_ptr<Plan>>& plans() {
   static auto* m = new std::map<Key, std::unique_ptr<Plan>>();
@@ -149,7 +139,7 @@ ffi::Error execute(const Key& k, void* src, void* wts, void* dst) {
   try {
     Plan* p = plan_for(k);
     auto& e = engine();
-    std::lock_guard<std::mutex> lock(stereodiff::exec_mutex());
+    std::lock_guard<std::mutex> lock(exec_mu);
     dnnl::stream s(e);
     dnnl::memory src_m(p->src, e, src), dst_m(p->dst, e, dst), user_w(p->user_wts, e, wts);
     dnnl::memory w = p->wts_buf ? p->wts_buf : user_w;
