@@ -275,13 +275,10 @@ def _family(name: str, inst, comps) -> str:
     metas = [m for _, m, _ in body if m] + [meta]
     core = next((m for o, m, _ in body if o in ("convolution", "dot") and m), meta)
     bwd = " [backward]" if any("transpose(" in m for m in metas) else ""
-    native = {o.split(":", 1)[1] for o in ops if o.startswith("custom-call:Sd")}
-    if native:
-        kind = "GroupNorm" if any("GroupNorm" in t for t in native) else "convs"
+    native = {o.split(":", 1)[1] for o in ops if o.startswith("custom-call:SdConv")}
+    if native:  # the transposed convs' forward runs the backward-data primitive
         pas = "backward" if any("Backward" in t for t in native) else "forward"
-        where = "2-D" if "/features/" in meta else "3-D"
-        return (f"native GroupNorm {pas}" if kind == "GroupNorm"
-                else f"oneDNN {where} convs {pas}")
+        return f"oneDNN {'2-D' if '/features/' in meta else '3-D'} convs ({pas} primitives)"
     if "convolution" in ops or ("dot" in ops and "/gamma" in core):
         if "/features/" in core:
             return "2-D convs (feature extractor)" + bwd

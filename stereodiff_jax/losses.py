@@ -102,7 +102,8 @@ def stereodiffuer_loss(
         terms[f"init_{k}"] = masked_loss(disp_init[k], gt, valid, init_loss)
         total = total + weights[k] * terms[f"init_{k}"]
     for row, k in enumerate(refine_scales):
-        terms[f"ref_{k}"] = sum(float(u) * masked_loss(disp_ref[t, row], gt, valid, refine_loss, pix_w)
-                                for t, u in enumerate(update_weights))
+        terms[f"ref_{k}"] = sum(
+            float(u) * masked_loss(disp_ref[t, row], gt, valid, refine_loss, pix_w)
+            for t, u in enumerate(update_weights))
         total = total + weights[k] * terms[f"ref_{k}"]
     return total, terms

@@ -79,3 +79,29 @@ def test_gpu_check_tiny_writes_every_section(tmp_path):
         assert row["estimate"]["estimated_peak_gb"] > 0
         # CPU devices report no memory stats; accelerators report the peak
         assert (row["peak_bytes_in_use"] is None) == (jax.default_backend() == "cpu")
+
+
+def test_compare_pytorch_profile_reads_custom_calls_and_tuple_types():
+    """The profiler's HLO index names thunks whose type is a tuple and files the oneDNN
+    extension's custom calls under their own family (a hand-written HLO excerpt)."""
+    sys.path.insert(0, os.path.join(REPO, "benchmarks"))
+    try:
+        import compare_pytorch
+    finally:
+        sys.path.pop(0)
+    hlo = "\n".join([
+        "ENTRY %main.1 (p: f32[2,4]) -> f32[2,4] {",
+        '  %cc.1 = f32[1,4,8,16,16]{4,3,2,1,0} custom-call(%a, %b), '
+        'custom_call_target="SdConvForward", metadata={op_name="jit(f)/gamma2/pre0_0/conv"}',
+        '  %cc.2 = f32[4,1,8,8,16]{4,3,2,1,0} custom-call(%c, %d), '
+        'custom_call_target="SdConvBackwardData", '
+        'metadata={op_name="jit(f)/features/layer1_0/conv1/conv"}',
+        '  %fusion.3 = (f32[2,4]{1,0}, f32[4]{0}) fusion(%e), kind=kLoop, calls=%fused_3',
+        "}",
+    ])
+    inst, comps = compare_pytorch._hlo_index(hlo)
+    assert inst["cc.1"][0] == "custom-call:SdConvForward"
+    assert inst["fusion.3"][0] == "fusion" and inst["fusion.3"][2] == "fused_3"
+    fam = lambda n: compare_pytorch._family(n, inst, comps)  # noqa: E731
+    assert fam("cc.1") == "oneDNN 3-D convs (forward primitives)"
+    assert fam("cc.2") == "oneDNN 2-D convs (backward primitives)"
