@@ -90,7 +90,7 @@ def stereodiffuer_loss(
                          f"update weights")
     if disp_ref.shape[1] != len(refine_scales):
         raise ValueError(f"disp_ref has {disp_ref.shape[1]} maps for scales {refine_scales}")
-    if refine_edge_weight < 0:
+    if not refine_edge_weight >= 0:  # NaN included
         raise ValueError(f"refine_edge_weight must be >= 0, got {refine_edge_weight}")
     pix_w = None
     if refine_edge_weight:

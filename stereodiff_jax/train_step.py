@@ -94,9 +94,10 @@ class StepSettings:
         for field in ("init_loss", "refine_loss"):
             if t.get(field, "mse") not in LOSSES:
                 raise ValueError(f"train.{field} must be one of {LOSSES}, got {t.get(field)!r}")
-        edge_w = float(t.get("refine_edge_weight", 0.0))
-        if edge_w < 0:
-            raise ValueError(f"train.refine_edge_weight must be >= 0, got {edge_w}")
+        edge_w = t.get("refine_edge_weight", 0.0)
+        if not isinstance(edge_w, (int, float)) or not edge_w >= 0:  # NaN fails >= 0 too
+            raise ValueError(f"train.refine_edge_weight must be a number >= 0, got {edge_w!r}")
+        edge_w = float(edge_w)
         decay = float(t.get("ema_decay", 0.0))
         if not 0.0 <= decay < 1.0:
             raise ValueError(f"train.ema_decay must be in [0, 1), got {decay}")

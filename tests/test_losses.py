@@ -120,7 +120,8 @@ def test_refine_edge_weight_hand_computed():
     with pytest.raises(ValueError, match="refine_edge_weight"):
         stereodiffuer_loss(init, ref, gt, valid, weights=(1.0,), refine_scales=(0,),
                            refine_edge_weight=-1.0)
-    c = default.get_config()
-    c.train.refine_edge_weight = -0.5
-    with pytest.raises(ValueError, match="train.refine_edge_weight"):
-        step_lib.StepSettings.from_config(c)
+    for bad in (-0.5, float("nan")):
+        c = default.get_config()
+        c.train.refine_edge_weight = bad
+        with pytest.raises(ValueError, match="train.refine_edge_weight must be a number"):
+            step_lib.StepSettings.from_config(c)
