@@ -44,7 +44,8 @@ def masked_loss(pred: jax.Array, gt: jax.Array, valid: jax.Array, kind: str = "m
         per = jnp.where(a < 1.0, 0.5 * diff**2, a - 0.5)
     else:
         raise ValueError(f"loss must be 'mse' or 'smooth_l1', got {kind!r}")
-    return jnp.sum(v * per) / jnp.maximum(jnp.sum(v), 1e-6 if pixel_weight is not None else 1.0)
+    # The floor only matters when no pixel counts (the sum is then 0 as well).
+    return jnp.sum(v * per) / jnp.maximum(jnp.sum(v), 1e-6)
 
 
 def stereodiffuer_loss(
