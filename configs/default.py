@@ -60,6 +60,9 @@ def get_config() -> ml_collections.ConfigDict:
     m.target = "disparity"  # what the diffusion denoises: "disparity" (paper) or "residual" (ours)
     m.residual_scale = 24.0  # "residual" only: px per unit, y0 = clip((D - D_ini) / scale, -1, 1)
     m.stop_grad_dini = False  # stop the gradient of D_ini inside the condition (ablation)
+    # Ours (issue 7): the factor on the gradient the refined terms send into the stereo part
+    # through the condition (features into SAP, confidences, D_ini); 1 = the paper, 0 = none.
+    m.condition_grad_scale = 1.0
     m.refine_stride = 1  # the U-Net runs at H / refine_stride (1 = full resolution)
     m.conv3d_impl = "auto"  # "fast" (CPU-friendly equivalent forms), "lax" (XLA's own), "auto" (fast on CPU)
     # "onednn" (3-D) and conv2d_impl = "onednn" (2-D): float32 convolutions on oneDNN, the

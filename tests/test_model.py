@@ -10,6 +10,7 @@ from stereodiff_jax import inference
 from stereodiff_jax import train_step as step_lib
 from stereodiff_jax.config_utils import load_config, model_config
 from stereodiff_jax.models.stereodiffuer import (
+    ModelConfig,
     StereoDiffuer,
     StereoOutputs,
     diffusion_target,
@@ -222,6 +223,48 @@ def test_option_variants_trace_with_consistent_shapes(config, batch, overrides):
             jax.random.PRNGKey(0), 3), settings=ss),
         {"params": state.params, "batch_stats": state.batch_stats})
     assert refined.shape == initial.shape == conf.shape == spread.shape == (1, H, W)
+
+
+def test_condition_grad_scale_scales_the_condition_gradient_into_the_stereo_part(config):
+    """model.condition_grad_scale: the condition's values do not depend on it; the gradient
+    of a function of the condition reaches the feature extractor and the regularisers
+    multiplied by it (0: exactly zero), while SAP and the cross-attention get theirs whole."""
+    variables = inference.init_variables(config, jax.random.PRNGKey(6))
+    x = jax.random.uniform(jax.random.PRNGKey(7), (1, H, W, 3), minval=-1, maxval=1)
+    conds, grads = {}, {}
+    for scale in (1.0, 0.25, 0.0):
+        c = config.copy_and_resolve_references()
+        c.model.condition_grad_scale = scale
+        model = StereoDiffuer(model_config(c))
+
+        def cond_sum(params, model=model):
+            out = model.apply({**variables, "params": params}, x, jnp.roll(x, -4, axis=2))
+            return jnp.sum(out.condition ** 2), out.condition
+
+        grads[scale], conds[scale] = jax.jit(jax.grad(cond_sum, has_aux=True))(
+            variables["params"])
+    np.testing.assert_array_equal(conds[0.25], conds[1.0])
+    np.testing.assert_array_equal(conds[0.0], conds[1.0])
+    stereo = [k for k in grads[1.0] if k.startswith(("features", "gammas"))]
+    assert stereo, sorted(grads[1.0])
+    for k in stereo + ["sap", "cross_attention"]:
+        full, quarter, zero = (jax.tree_util.tree_leaves(grads[s][k]) for s in (1.0, 0.25, 0.0))
+        scale = 1.0 if k in ("sap", "cross_attention") else 0.25
+        assert sum(float(jnp.abs(g).sum()) for g in full) > 0, k
+        for f, q, z in zip(full, quarter, zero):
+            np.testing.assert_allclose(q, scale * f, rtol=1e-4, atol=1e-6 * float(
+                jnp.abs(f).max()))
+            if k not in ("sap", "cross_attention"):
+                assert not np.any(np.asarray(z)), k
+            else:
+                np.testing.assert_allclose(z, f, rtol=1e-4, atol=1e-6 * float(jnp.abs(f).max()))
+
+
+@pytest.mark.parametrize("bad", [-0.1, 1.5, float("nan"), "half", True])
+def test_condition_grad_scale_refuses_values_outside_0_1(config, bad):
+    fields = {**config.model.to_dict(), "condition_grad_scale": bad}
+    with pytest.raises(ValueError, match="condition_grad_scale must be a number in"):
+        ModelConfig.from_dict(fields)
 
 
 def test_lax_and_fast_conv_forms_give_the_same_network(config):

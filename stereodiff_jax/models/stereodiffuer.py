@@ -116,6 +116,12 @@ class ModelConfig:
     target: str = "disparity"
     residual_scale: float = 24.0  # px per unit of the residual target (D / 8 at D = 192)
     stop_grad_dini: bool = False
+    # Ours (issue 7): the gradient that the refined terms send into the stereo part through
+    # the condition's inputs (the image features SAP reads, the confidences the
+    # cross-attention queries with, D_ini) multiplied by this factor; forward values are
+    # unchanged. 1 = the paper (end to end); 0 = stop_gradient: the refined terms train SAP,
+    # the cross-attention and the U-Net only, and the initial terms alone the stereo part.
+    condition_grad_scale: float = 1.0
     refine_stride: int = 1
     conv3d_impl: str = "auto"
     # 2-D convolutions (feature extractor, U-Net): "xla" (XLA's own), "onednn" (float32 on
@@ -152,6 +158,11 @@ class ModelConfig:
             raise ValueError(f"target must be 'disparity' or 'residual', got {self.target!r}")
         if not self.residual_scale > 0:
             raise ValueError(f"residual_scale must be positive (px), got {self.residual_scale}")
+        if (not isinstance(self.condition_grad_scale, (int, float))
+                or isinstance(self.condition_grad_scale, bool)
+                or not 0.0 <= self.condition_grad_scale <= 1.0):  # NaN fails too
+            raise ValueError(f"condition_grad_scale must be a number in [0, 1], got "
+                             f"{self.condition_grad_scale!r}")
         if self.attention not in ATTENTIONS:
             raise ValueError(f"attention must be one of {ATTENTIONS}, got {self.attention!r}")
         if self.refinement not in REFINEMENTS:
@@ -264,6 +275,7 @@ class StereoDiffuer(nn.Module):
         parts, s = [], None
         if c.condition == "dini_and_cprime" and c.refinement != "none":
             feat = l4[:B] if c.sap_input == "l4" else gl
+            feat = scale_gradient(feat, c.condition_grad_scale)
             if c.attention == "sap":
                 s = self.sap(feat)  # [B, H/4, W/4, C]
             elif c.attention == "none":
@@ -273,6 +285,7 @@ class StereoDiffuer(nn.Module):
             h4, w4 = s.shape[1], s.shape[2]
             # One cross-attention call for the three confidence maps (scales stacked on batch).
             conf_q = jnp.concatenate([resize_map(p, h4, w4) for p in conf], axis=0)
+            conf_q = scale_gradient(conf_q, c.condition_grad_scale)
             s_rep = jnp.concatenate([s] * K, axis=0)
             cprime = self.cross_attention(s_rep, conf_q)  # [K B, h4, w4, cond]
             if self.cond_layer_norm is not None:
@@ -280,6 +293,7 @@ class StereoDiffuer(nn.Module):
             cprime = cprime.astype(jnp.float32)  # the condition is float32 (small; see denoise)
             parts.append(resize_map(cprime, hr, wr).reshape(K, B, hr, wr, -1))
         dini = jax.lax.stop_gradient(disp_init) if c.stop_grad_dini else disp_init
+        dini = scale_gradient(dini, c.condition_grad_scale)
         dnorm = normalize_disparity(dini, c.max_disp).reshape(K * B, H, W)
         dnorm = resize_map(dnorm, hr, wr).reshape(K, B, hr, wr, 1)
         if c.cond_image:
@@ -338,6 +352,16 @@ class StereoDiffuer(nn.Module):
         if self.cfg.residual_y0 and self.cfg.target == "disparity":
             out = cond[..., -1] + out
         return out
+
+
+def scale_gradient(x: jax.Array, scale: float) -> jax.Array:
+    """x in the forward pass, scale * (the incoming gradient) in the backward pass."""
+    if scale == 1.0:
+        return x
+    if scale == 0.0:
+        return jax.lax.stop_gradient(x)
+    held = jax.lax.stop_gradient(x)
+    return held + scale * (x - held)
 
 
 def _window(d: jax.Array, r: int, init, op) -> jax.Array:
