@@ -106,6 +106,9 @@ def get_config() -> ml_collections.ConfigDict:
     # Ours (issue 7): the refined terms weight the ground truth's edge-region pixels 1 + w
     # (metrics.edge_region_masks); the paper's loss is unweighted (0).
     t.refine_edge_weight = 0.0
+    # Ours (issue 7): the refined terms' penalty is refine_loss(e) + lambda e^2 (0 = the
+    # paper's refine_loss alone).
+    t.refine_mse_weight = 0.0
     t.adam_b1 = 0.9
     t.adam_b2 = 0.999
     t.checkpoint_every_steps = 2000

@@ -62,6 +62,7 @@ class StepSettings:
     init_loss: str = "mse"
     refine_loss: str = "mse"
     refine_edge_weight: float = 0.0
+    refine_mse_weight: float = 0.0
     ema_decay: float = 0.0
     sampler_indices: tuple = ()
     sampler_index_fraction: float = 0.0
@@ -94,10 +95,7 @@ class StepSettings:
         for field in ("init_loss", "refine_loss"):
             if t.get(field, "mse") not in LOSSES:
                 raise ValueError(f"train.{field} must be one of {LOSSES}, got {t.get(field)!r}")
-        edge_w = t.get("refine_edge_weight", 0.0)
-        if not isinstance(edge_w, (int, float)) or not edge_w >= 0:  # NaN fails >= 0 too
-            raise ValueError(f"train.refine_edge_weight must be a number >= 0, got {edge_w!r}")
-        edge_w = float(edge_w)
+        edge_w, mse_w = (_non_negative(t, f) for f in ("refine_edge_weight", "refine_mse_weight"))
         decay = float(t.get("ema_decay", 0.0))
         if not 0.0 <= decay < 1.0:
             raise ValueError(f"train.ema_decay must be in [0, 1), got {decay}")
@@ -118,6 +116,7 @@ class StepSettings:
                    init_loss=str(t.get("init_loss", "mse")),
                    refine_loss=str(t.get("refine_loss", "mse")),
                    refine_edge_weight=edge_w,
+                   refine_mse_weight=mse_w,
                    ema_decay=decay,
                    sampler_indices=tuple(int(j) for j in sampler_idx),
                    sampler_index_fraction=frac,
@@ -129,6 +128,14 @@ class StepSettings:
 
 
 LOSSES = ("mse", "smooth_l1")
+
+
+def _non_negative(t: ml_collections.ConfigDict, field: str) -> float:
+    value = t.get(field, 0.0)
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= 0:
+        raise ValueError(f"train.{field} must be a number >= 0, got {value!r}")  # NaN too
+    return float(value)
+
 # What the training step noises into y^[j] (diffusion.train_noised): "target" (the paper's
 # forward process, q(y^[j] | y0)) or "initial" (ours: the initial map in the diffusion's
 # space, norm(D_ini) without gradient; the U-Net still predicts y0).
@@ -374,7 +381,8 @@ def compute_loss(params, batch_stats, batch, key, settings: StepSettings, train:
     loss, terms = stereodiffuer_loss(out.disp_init, d_ref, gt, valid, refine_scales=ks,
                                      weights=settings.loss_weights, init_loss=settings.init_loss,
                                      refine_loss=settings.refine_loss,
-                                     refine_edge_weight=settings.refine_edge_weight)
+                                     refine_edge_weight=settings.refine_edge_weight,
+                                     refine_mse_weight=settings.refine_mse_weight)
     return loss, (_metrics(loss, terms, out.disp_init, d_ref, gt, valid, ks,
                            "epe_ref_teacher_forced"), new_stats)
 
@@ -415,7 +423,8 @@ def _refiner_loss(model, variables, out, cond, gt, valid, settings, new_stats):
     loss, terms = stereodiffuer_loss(out.disp_init, d_ref, gt, valid, refine_scales=ks,
                                      weights=settings.loss_weights, init_loss=settings.init_loss,
                                      refine_loss=settings.refine_loss, update_weights=weights,
-                                     refine_edge_weight=settings.refine_edge_weight)
+                                     refine_edge_weight=settings.refine_edge_weight,
+                                     refine_mse_weight=settings.refine_mse_weight)
     # the last update is the operator's output
     return loss, (_metrics(loss, terms, out.disp_init, d_ref[-1], gt, valid, ks, "epe_ref"),
                   new_stats)

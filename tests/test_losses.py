@@ -125,3 +125,24 @@ def test_refine_edge_weight_hand_computed():
         c.train.refine_edge_weight = bad
         with pytest.raises(ValueError, match="train.refine_edge_weight must be a number"):
             step_lib.StepSettings.from_config(c)
+
+
+def test_refine_mse_weight_hand_computed():
+    # errors 0.5 px (smooth L1 0.125) and 3 px (2.5) on the refined map, none on the initial:
+    # with lambda = 0.2 each pixel adds 0.2 e^2 (0.05, 1.8).
+    gt = jnp.full((1, 1, 2), 10.0)
+    valid = training_valid_mask(gt, 192)
+    ref = (gt + jnp.array([0.5, 3.0]))[None]
+    kw = dict(weights=(1.0,), refine_scales=(0,), refine_loss="smooth_l1")
+    _, plain = stereodiffuer_loss(gt[None], ref, gt, valid, **kw)
+    assert float(plain["ref_0"]) == pytest.approx((0.125 + 2.5) / 2)
+    _, mixed = stereodiffuer_loss(gt[None], ref, gt, valid, refine_mse_weight=0.2, **kw)
+    assert float(mixed["ref_0"]) == pytest.approx((0.125 + 0.05 + 2.5 + 1.8) / 2)
+    assert float(mixed["init_0"]) == 0.0
+    with pytest.raises(ValueError, match="refine_mse_weight must be >= 0"):
+        stereodiffuer_loss(gt[None], ref, gt, valid, refine_mse_weight=-0.1, **kw)
+    for bad in (-0.5, float("nan")):  # the ConfigDict itself refuses non-numbers
+        c = default.get_config()
+        c.train.refine_mse_weight = bad
+        with pytest.raises(ValueError, match="train.refine_mse_weight must be a number"):
+            step_lib.StepSettings.from_config(c)
