@@ -11,6 +11,13 @@ the training input y^[j]:
   chain    as `target`, but half of the examples sit at a sampler index and take the
            state the reverse chain itself reaches there from the "dini" start (no gradient;
            `diffusion.train_sampler_chain`).
+  perturbed q_sample(norm(P(gt)), j, eps), j uniform, P a random structured degradation of the
+           ground truth (`perturbation.perturb_disparity`: the x4 upsampling ramp, a sideways
+           shift of the edges, a smooth offset; `diffusion.train_noised = "perturbed"`);
+  perturbed_mix  as `perturbed` for half of the examples and `initial` for the others;
+  unroll   the sampler's whole chain from the "dini" start (800, 355, 88, 0) with the gradient
+           through every step, a smooth-L1 term on each step's y0_hat weighted 0.8^(3 - t)
+           (t = 0 first), as RAFT trains its updates; 4 U-Net calls per example;
   selfcond as `initial`, and the U-Net also sees its previous estimate E (self-conditioning,
            Chen et al. 2022, "Analog Bits"): E - D_ini in px and the photometric error
            left - right(x - E), so that a later step can check the earlier one against the
@@ -47,12 +54,13 @@ import optax  # noqa: E402
 
 from benchmarks.refiner_probe import add_probe_args, errors, probe_data, write_result  # noqa: E402
 from stereodiff_jax import schedule as sched_lib  # noqa: E402
+from stereodiff_jax.perturbation import perturb_disparity  # noqa: E402
 from stereodiff_jax.models.stereodiffuer import local_detail, local_extremes, warp_right  # noqa: E402
 from stereodiff_jax.models.unet import ConditionalUNet  # noqa: E402
 from stereodiff_jax.sampler import reverse_sample  # noqa: E402
 
 INDICES = (0, 88, 355, 800)
-MODES = ("target", "initial", "chain", "selfcond")
+MODES = ("target", "initial", "chain", "selfcond", "perturbed", "perturbed_mix", "unroll")
 
 
 def with_detail(d: dict, cfg, extremes: bool = False) -> jnp.ndarray:
@@ -74,7 +82,9 @@ def self_cond(c, right, left, est, D):
     return jnp.concatenate([c[..., :-1], extra, c[..., -1:]], axis=-1)
 
 
-def probe(train, val, mode, cfg, *, steps, lr, batch, seed, extremes=False) -> dict:
+def probe(train, val, mode, cfg, *, steps, lr, batch, seed, extremes=False,
+          perturb=None) -> dict:
+    perturb = dict(perturb or {})
     D = float(cfg.max_disp)
     norm = lambda d: 2.0 * d / D - 1.0  # noqa: E731
     denorm = lambda y: (y + 1.0) * D / 2.0  # noqa: E731
@@ -111,13 +121,32 @@ def probe(train, val, mode, cfg, *, steps, lr, batch, seed, extremes=False) -> d
         n = gt.shape[0]
         j = jax.random.randint(k1, (n,), 0, 1000)
         eps = jax.random.normal(k2, gt.shape)
-        y = sched_lib.q_sample(sch, c[..., -1] if mode in ("initial", "selfcond") else norm(gt),
-                               j, eps)
+        src = c[..., -1] if mode in ("initial", "selfcond") else norm(gt)
+        if mode.startswith("perturbed"):
+            pert = jnp.clip(perturb_disparity(jax.random.fold_in(k3, 2), gt, **perturb), 0.0, D)
+            src = norm(pert)
+            if mode == "perturbed_mix":
+                on = jax.random.uniform(jax.random.fold_in(k3, 3), (n,)) < 0.5
+                src = jnp.where(on[:, None, None], c[..., -1], src)
+        y = sched_lib.q_sample(sch, src, j, eps)
         if sc:
             first = jax.lax.stop_gradient(denorm(jnp.clip(denoise(p, y, j, c, im), -1.0, 1.0)))
             on = jax.random.uniform(k3, (n,)) < 0.5
             est = jnp.where(on[:, None, None], first, denorm(c[..., -1]))
             return optax.huber_loss(denorm(denoise(p, y, j, c, im, est)), gt, delta=1.0).mean()
+        if mode == "unroll":
+            desc = INDICES[::-1]
+            yy = sched_lib.q_sample(sch, c[..., -1], jnp.full((n,), desc[0]), eps)
+            total, wsum = 0.0, 0.0
+            for t, (jc, jn) in enumerate(zip(desc, desc[1:] + desc[-1:])):
+                jc_, jn_ = jnp.full((n,), jc), jnp.full((n,), jn)
+                y0p = denoise(p, yy, jc_, c)
+                wt = 0.8 ** (len(desc) - 1 - t)
+                total = total + wt * optax.huber_loss(denorm(y0p), gt, delta=1.0).mean()
+                wsum += wt
+                y0c = jnp.clip(y0p, -1.0, 1.0)
+                yy = a(jn_) * y0c + b(jn_) * (yy - a(jc_) * y0c) / b(jc_)
+            return total / wsum
         if mode == "chain":
             pos = jax.random.randint(k3, (n,), 0, len(INDICES))
             on = jax.random.uniform(jax.random.fold_in(k3, 1), (n,)) < 0.5
@@ -170,6 +199,7 @@ def probe(train, val, mode, cfg, *, steps, lr, batch, seed, extremes=False) -> d
         return est
 
     out = {"mode": mode, "extremes": bool(extremes), "train_seconds": seconds,
+           **({"perturb": perturb} if mode.startswith("perturbed") else {}),
            "initial": errors(np.asarray(val["dini"]), g_va, D),
            "1_step": errors(np.asarray(sample(params, c_va, im_va, (800,))), g_va, D),
            "2_steps": errors(np.asarray(sample(params, c_va, im_va, (0, 800))), g_va, D),
@@ -192,6 +222,8 @@ def main(argv=None):
     ap.add_argument("--extremes", default="0",
                     help="comma-separated 0/1 per run: add the initial map's local extremes "
                          "(model.cond_dini_extremes) to the condition; each mode runs for each")
+    ap.add_argument("--perturb", default="1.0,2,2.0",
+                    help="ramp_max,shift_px,offset_px of the perturbed modes")
     add_probe_args(ap, steps=400, batch=2)
     a = ap.parse_args(argv)
     modes = a.modes.split(",")
@@ -201,8 +233,10 @@ def main(argv=None):
     cfg, train, val = probe_data(a)
     rows = []
     for mode, ex in [(m, e) for m in modes for e in a.extremes.split(",")]:
+        rm, sp, op = a.perturb.split(",")
         r = probe(train, val, mode, cfg, steps=a.steps, lr=a.lr, batch=a.batch, seed=a.seed,
-                  extremes=ex == "1")
+                  extremes=ex == "1",
+                  perturb=dict(ramp_max=float(rm), shift_px=int(sp), offset_px=float(op)))
         rows.append(r)
         fmt = lambda e: f"{e['all']:.3f} (edge {e['edge']:.3f}, non-edge {e['non_edge']:.3f})"  # noqa: E731
         tf = " ".join(f"{j}: {e['all']:.3f}" for j, e in r["teacher_forced"].items())

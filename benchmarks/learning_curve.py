@@ -5,7 +5,8 @@
 
 Every `--eval_every_minutes` of training (evaluation time is not counted) the current
 weights (the EMA weights when the config keeps them) predict every held-out pair, and the
-initial and refined maps are scored: EPE, bad-3 and the paper's edge / non-edge EPE, pooled.
+initial and refined maps (and, with model.cond_dini_guided, the initial map through guided
+upsampling, the refinement's non-learned cue) are scored: EPE, bad-3 and the paper's edge / non-edge EPE, pooled.
 Held-out data that no config trains on:
   - `synthetic`: our generator with another seed (synthetic_seed + 1), 160 x 320 frames;
   - `planes`: the second generator (`stereodiff_jax.data.synthetic_planes`), 240 x 480;
@@ -44,7 +45,10 @@ def plot(curve: dict, path: str) -> None:
     fig, axes = plt.subplots(1, len(names), figsize=(5 * len(names), 3.8), squeeze=False)
     for ax, name in zip(axes[0], names):
         x = [r["train_minutes"] for r in recs]
-        for method, colour in (("initial", "tab:blue"), ("refined", "tab:red")):
+        for method, colour in (("initial", "tab:blue"), ("refined", "tab:red"),
+                               ("guided", "tab:green")):
+            if method not in recs[0][name]:
+                continue  # "guided": only with model.cond_dini_guided
             ax.plot(x, [r[name][method]["all_epe"] for r in recs], "-o", color=colour, ms=3,
                     label=f"{method} EPE")
             ax.plot(x, [r[name][method]["edge_epe"] for r in recs], "--", color=colour,
@@ -140,7 +144,9 @@ def main(argv=None) -> dict:
         save()
         plot(curve, args.out + ".png")
         line = "  ".join(f"{n}: init {rec[n]['initial']['all_epe']:.2f} ref "
-                         f"{rec[n]['refined']['all_epe']:.2f} (sgbm {curve['sgbm'][n]['all_epe']:.2f})"
+                         f"{rec[n]['refined']['all_epe']:.2f}"
+                         + (f" guided {rec[n]['guided']['all_epe']:.2f}" if "guided" in rec[n] else "")
+                         + f" (sgbm {curve['sgbm'][n]['all_epe']:.2f})"
                          for n in sources)
         print(f"[curve] step {step}, {rec['train_minutes']:.1f} train min: {line}", flush=True)
 

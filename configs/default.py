@@ -47,6 +47,11 @@ def get_config() -> ml_collections.ConfigDict:
     # ours: add max_9x9(D_ini) - D_ini and D_ini - min_9x9(D_ini) in px (issue 7)
     m.cond_dini_extremes = False
     m.extreme_radii = (4,)
+    # ours: add guided - D_ini in px, the initial map through joint bilateral upsampling
+    # guided by the left image (regression.guided_upsample; sigma_r in [-1, 1] image units)
+    m.cond_dini_guided = False
+    m.guided_sigma_r = 0.15
+    m.guided_radius = 2
     m.condition = "dini_and_cprime"  # or "dini_only": no SAP / C' ("diffusion without SAP")
     m.refinement = "diffusion"  # or "none" / "cnn" / "convgru" (Table "refinement strategies")
     m.norm = "batch"  # stereo-part normalisation: "batch" (GwcNet, paper) or "group" (tiny batches)
@@ -83,8 +88,13 @@ def get_config() -> ml_collections.ConfigDict:
     d.train_refine_scales = (0, 1, 2)  # scales whose D_ini is refined in training (0=coarsest)
     d.train_sampler_index_fraction = 0.0  # ours: share of examples whose j is a sampler index
     d.train_sampler_inputs = False  # ours: those examples get the sampler's own input (see train_step.py)
-    d.train_noised = "target"  # paper: y^[j] noises y0; "initial" (ours): noises norm(D_ini), see train_step.py
+    d.train_noised = "target"  # paper: y^[j] noises y0; "initial" / "perturbed" (ours), see train_step.py
     d.train_sampler_chain = False  # ours: ... computed by the whole chain from the start (n - 1 calls)
+    # ours, for train_noised = "perturbed": (ramp_max, shift_px, offset_px) of the ground
+    # truth's degradation (perturbation.perturb_disparity), and the share of examples that
+    # noise the initial map instead
+    d.train_perturb = (1.0, 2, 2.0)
+    d.train_perturb_initial_fraction = 0.0
     d.eval_seed = 0  # fixed PRNG seed of the start noise at evaluation
 
     t = c.train = ml_collections.ConfigDict()

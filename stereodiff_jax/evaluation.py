@@ -125,6 +125,10 @@ def evaluate_source(variables, config, source, *, name: str, num_steps: Optional
     steps = int(num_steps or config.diffusion.num_steps)
     n = len(source) if max_pairs is None else min(len(source), int(max_pairs))
     accs = {m: metrics.ErrorAccumulator() for m in METHODS if m != "sgbm" or with_sgbm}
+    if bool(config.model.get("cond_dini_guided", False)):
+        # the refinement's non-learned cue on its own (model.cond_dini_guided): what the
+        # learned refinement must beat to have added anything to it
+        accs["guided"] = metrics.ErrorAccumulator()
     bounded = name in BOUNDED_SOURCES
     if out_dir:
         os.makedirs(out_dir, exist_ok=True)
@@ -152,6 +156,8 @@ def evaluate_source(variables, config, source, *, name: str, num_steps: Optional
             gt = np.where(m["all"], s["disp"], 0.0)
             accs["initial"].update(pred.initial, gt, m)
             accs["refined"].update(pred.refined, gt, m)
+            if "guided" in accs:
+                accs["guided"].update(pred.guided, gt, m)
             if unc is not None:
                 unc.update(uncertainty_maps(pred), np.abs(pred.refined - gt), m["all"])
             if with_sgbm:

@@ -39,6 +39,9 @@ class Prediction:
     initial: np.ndarray  # [H, W] float32, px: the finest initial (soft-argmin) map
     confidence: np.ndarray  # [H, W] float32: finest-scale peak probability, upsampled
     samples_std: Optional[np.ndarray] = None  # [H, W] float32, px: spread over the samples
+    # [H, W] float32, px: the initial map through guided upsampling (model.cond_dini_guided),
+    # the refinement's non-learned cue, scored on its own by the evaluation; else None
+    guided: Optional[np.ndarray] = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -85,7 +88,8 @@ def sample_keys(key: jax.Array, num_samples: int) -> jax.Array:
     return jnp.stack([key] + [jax.random.fold_in(key, k) for k in range(1, num_samples)])
 
 
-def predict_padded(variables, left, right, keys, *, settings: SamplerSettings):
+def predict_padded(variables, left, right, keys, *, settings: SamplerSettings,
+                   with_guided: bool = False):
     """The jit-able core. left/right float [-1, 1], [B, H, W, 3] with H, W multiples of 64;
     keys [K, 2]: one start-noise key per sample.
 
@@ -94,7 +98,11 @@ def predict_padded(variables, left, right, keys, *, settings: SamplerSettings):
     confidence [B, H, W], samples_std [B, H, W]) in pixels: `refined` is the mean of the K
     refined maps (the Monte-Carlo estimate of the posterior mean; with K = 1 it is that one
     sample, bit for bit the single prediction) and `samples_std` their standard deviation.
+    with_guided (needs model.cond_dini_guided): a fifth output, the finest initial map
+    through guided upsampling [B, H, W].
     """
+    if with_guided and not settings.model.cond_dini_guided:
+        raise ValueError("with_guided needs a model with cond_dini_guided")
     cfg = settings.model
     model = StereoDiffuer(cfg)
     out = model.apply(variables, left, right, train=False)
@@ -112,8 +120,9 @@ def predict_padded(variables, left, right, keys, *, settings: SamplerSettings):
         # The other refinement operators are deterministic: one call, no samples to spread.
         last = model.apply(variables, cond, method=StereoDiffuer.refine)[-1]
         refined = denormalize_disparity(resize_map(last, H, W), cfg.max_disp)
-        return (refined, out.disp_init[-1], resize_map(out.confidence[-1], H, W),
+        outs = (refined, out.disp_init[-1], resize_map(out.confidence[-1], H, W),
                 jnp.zeros_like(refined))
+        return outs + (out.guided[-1],) if with_guided else outs
     y_init = start_state(settings, schedule, cond_k, noise.reshape(K * B, hr, wr))
 
     def denoise_fn(y, j, c):
@@ -127,10 +136,12 @@ def predict_padded(variables, left, right, keys, *, settings: SamplerSettings):
     spread = jnp.std(maps, axis=0)
     initial = out.disp_init[-1]
     conf = resize_map(out.confidence[-1], H, W)
+    if with_guided:
+        return refined, initial, conf, spread, out.guided[-1]
     return refined, initial, conf, spread
 
 
-_predict_jit = jax.jit(predict_padded, static_argnames=("settings",))
+_predict_jit = jax.jit(predict_padded, static_argnames=("settings", "with_guided"))
 
 
 class InputTooLargeError(ValueError):
@@ -200,7 +211,8 @@ def _compiled_predict(variables, lp, rp, key, settings: SamplerSettings, size: t
     tree = jax.tree_util.tree_structure(variables)
     k = (tree, lp.shape, key.shape, settings)
     if k not in _compiled:
-        _compiled[k] = _predict_jit.lower(variables, lp, rp, key, settings=settings).compile()
+        _compiled[k] = _predict_jit.lower(variables, lp, rp, key, settings=settings,
+                                          with_guided=settings.model.cond_dini_guided).compile()
     exe = _compiled[k]
     if memory_budget is not None:
         m = exe.memory_analysis()
@@ -271,6 +283,7 @@ def predict(variables, left: np.ndarray, right: np.ndarray, *,
     budget = available_memory_bytes() if memory_budget == -1 else memory_budget
     exe = _compiled_predict(variables, lp, rp, keys, settings, np.shape(left)[:2], budget)
     outs = exe(variables, lp, rp, keys)
-    r, i, c, sd = [np.asarray(unpad(np.asarray(x)[0], pad), np.float32) for x in outs]
-    return Prediction(refined=r, initial=i, confidence=c, samples_std=sd)
+    r, i, c, sd, *g = [np.asarray(unpad(np.asarray(x)[0], pad), np.float32) for x in outs]
+    return Prediction(refined=r, initial=i, confidence=c, samples_std=sd,
+                      guided=g[0] if g else None)
 

@@ -29,6 +29,7 @@ from stereodiff_jax.losses import stereodiffuer_loss, training_valid_mask
 from stereodiff_jax.models.cost_volume import avg_pool
 from stereodiff_jax.models.refiners import update_weights
 from stereodiff_jax.models.regression import denormalize_disparity, resize_map
+from stereodiff_jax.perturbation import perturb_disparity
 from stereodiff_jax.models.stereodiffuer import (
     ModelConfig,
     StereoDiffuer,
@@ -69,6 +70,8 @@ class StepSettings:
     sampler_inputs: bool = False
     sampler_chain: bool = False
     noised: str = "target"
+    perturb: tuple = (1.0, 2, 2.0)  # ramp_max, shift_px, offset_px of noised = "perturbed"
+    perturb_initial_fraction: float = 0.0
     start: str = "noise"
     clip_y0: bool = True
     trainable: str = "all"
@@ -106,6 +109,11 @@ class StepSettings:
         noised = str(d.get("train_noised", "target"))
         if noised not in NOISED:
             raise ValueError(f"diffusion.train_noised must be one of {NOISED}, got {noised!r}")
+        perturb = _perturb_strengths(d.get("train_perturb", (1.0, 2, 2.0)))
+        pif = d.get("train_perturb_initial_fraction", 0.0)
+        if isinstance(pif, bool) or not isinstance(pif, (int, float)) or not 0.0 <= pif <= 1.0:
+            raise ValueError(f"diffusion.train_perturb_initial_fraction must be a number in "
+                             f"[0, 1], got {pif!r}")
         sampler_idx = sched_lib.sampling_indices(int(d.num_steps), int(d.num_timesteps),
                                                  single_step=str(d.single_step)) if frac else ()
         return cls(model=model_config(config),
@@ -122,7 +130,7 @@ class StepSettings:
                    sampler_index_fraction=frac,
                    sampler_inputs=bool(d.get("train_sampler_inputs", False)),
                    sampler_chain=bool(d.get("train_sampler_chain", False)),
-                   noised=noised,
+                   noised=noised, perturb=perturb, perturb_initial_fraction=float(pif),
                    start=str(d.start), clip_y0=bool(d.clip_y0),
                    trainable=_check_trainable(str(t.get("trainable", "all"))))
 
@@ -136,10 +144,28 @@ def _non_negative(t: ml_collections.ConfigDict, field: str) -> float:
         raise ValueError(f"train.{field} must be a number >= 0, got {value!r}")  # NaN too
     return float(value)
 
+def _perturb_strengths(value) -> tuple:
+    """diffusion.train_perturb (ramp_max in [0, 1], shift_px an integer >= 0, offset_px >= 0)
+    -> a tuple of those, or a ValueError naming the field."""
+    try:
+        ramp_max, shift_px, offset_px = value
+        ok = (0.0 <= float(ramp_max) <= 1.0 and float(offset_px) >= 0.0
+              and int(shift_px) == shift_px and int(shift_px) >= 0)
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        raise ValueError(f"diffusion.train_perturb must be (ramp_max in [0, 1], shift_px an "
+                         f"integer >= 0, offset_px >= 0), got {value!r}")
+    return float(ramp_max), int(shift_px), float(offset_px)
+
+
 # What the training step noises into y^[j] (diffusion.train_noised): "target" (the paper's
-# forward process, q(y^[j] | y0)) or "initial" (ours: the initial map in the diffusion's
-# space, norm(D_ini) without gradient; the U-Net still predicts y0).
-NOISED = ("target", "initial")
+# forward process, q(y^[j] | y0)), "initial" (ours: the initial map in the diffusion's
+# space, norm(D_ini) without gradient; the U-Net still predicts y0) or "perturbed" (ours:
+# the ground truth degraded the way an estimate is wrong, `perturbation.perturb_disparity`
+# with diffusion.train_perturb's strengths; diffusion.train_perturb_initial_fraction of the
+# examples take the initial map instead).
+NOISED = ("target", "initial", "perturbed")
 TRAINABLE = ("all", "refinement")
 # The refinement operators' modules: the diffusion U-Net, or the CNN / ConvGRU refiner.
 REFINEMENT_OPERATORS = ("unet", "refiner")
@@ -359,6 +385,27 @@ def compute_loss(params, batch_stats, batch, key, settings: StepSettings, train:
         # 4 steps were worse than 1 (frozen-stereo probe, held-out EPE: initial 1.436 px;
         # target noised 1.393 after 1 step, 1.507 after 4; initial noised 1.315 / 1.312).
         y0_in = jax.lax.stop_gradient(initial_target(cfg, cond))
+    elif settings.noised == "perturbed":
+        # Ours (issue 7): with "initial" y holds nothing the condition does not, and the
+        # U-Net learns to ignore it (the sampler's steps then do nothing). Here y holds the
+        # ground truth degraded as an estimate is wrong (the x4 upsampling ramp, edges
+        # shifted sideways, a smooth offset; random strengths per example): close to the
+        # target but never it, so the U-Net learns to improve the map it is given.
+        d_ini = jax.lax.stop_gradient(dini)
+        filled = jnp.where(valid[None], jnp.clip(jnp.where(valid, gt, 0.0), 0.0,
+                                                 cfg.max_disp)[None], d_ini)
+        ramp_max, shift_px, offset_px = settings.perturb
+        pert = perturb_disparity(jax.random.fold_in(key, 5), filled.reshape(kb, H, W),
+                                 ramp_max=ramp_max, shift_px=shift_px, offset_px=offset_px)
+        pert = jnp.clip(pert, 0.0, cfg.max_disp).reshape(len(ks), B, H, W)
+        y0_in = diffusion_target(cfg, pert, d_ini).reshape(kb, H, W)
+        if r > 1:
+            y0_in = avg_pool(y0_in[..., None], r)[..., 0]
+        if settings.perturb_initial_fraction > 0:
+            take_init = (jax.random.uniform(jax.random.fold_in(key, 6), (kb,))
+                         < settings.perturb_initial_fraction)
+            y0_in = jnp.where(take_init[:, None, None], initial_target(cfg, cond), y0_in)
+        y0_in = jax.lax.stop_gradient(y0_in)
     else:
         y0_in = y0
     y_j = sched_lib.q_sample(schedule, y0_in, j, eps)

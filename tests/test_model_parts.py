@@ -67,6 +67,32 @@ def test_upsampled_disparity_is_in_full_resolution_pixels():
     np.testing.assert_allclose(R.denormalize_disparity(y, 192), [0, 96, 192], atol=1e-5)
 
 
+def test_guided_upsampling_keeps_a_depth_step_that_bilinear_ramps():
+    # Low resolution (f = 4): two sample columns at 0 planes, two at 2 planes (8 px at full
+    # resolution); the left image changes colour exactly where the depth steps (column 8).
+    d = jnp.array([[[0.0, 0.0, 2.0, 2.0]] * 2])  # [1, 2, 4]
+    img = jnp.where(jnp.arange(16)[None, None, :, None] < 8, -0.5, 0.5) * jnp.ones((1, 8, 16, 3))
+    g = R.guided_upsample(d, img, sigma_r=0.15)
+    step = np.where(np.arange(16) < 8, 0.0, 8.0)
+    np.testing.assert_allclose(g[0], np.broadcast_to(step, (8, 16)), atol=1e-3)
+    bil = R.upsample_disparity(d, 8, 16)
+    assert float(bil[0, 0, 7]) > 1.0 and float(bil[0, 0, 8]) < 7.0  # the ramp it replaces
+    # a constant map stays constant (in full-resolution px) whatever the image
+    noisy = jax.random.uniform(jax.random.PRNGKey(0), (1, 8, 16, 3), minval=-1, maxval=1)
+    np.testing.assert_allclose(R.guided_upsample(jnp.full((1, 2, 4), 3.0), noisy, 0.15), 12.0,
+                               atol=1e-4)
+    # a pixel whose colour matches no sample falls back to the bilinear value (no NaN)
+    odd = img.at[0, 3, 5].set(40.0)
+    got = R.guided_upsample(d, odd, sigma_r=0.15)
+    assert bool(jnp.all(jnp.isfinite(got)))
+    assert float(got[0, 3, 5]) == pytest.approx(float(bil[0, 3, 5]), abs=1e-4)
+    # the gradient reaches the disparities, not the image
+    gd, gi = jax.grad(lambda a, b: R.guided_upsample(a, b, 0.15).sum(), argnums=(0, 1))(d, img)
+    assert float(jnp.abs(gd).sum()) > 0 and float(jnp.abs(gi).sum()) == 0.0
+    with pytest.raises(ValueError, match="one integer factor"):
+        R.guided_upsample(d, jnp.zeros((1, 8, 12, 3)), 0.15)
+
+
 def _conv(x, kernel, bias):
     """NumPy 'SAME' conv of NHWC x with an HWIO kernel (odd size)."""
     kh, kw = kernel.shape[:2]
@@ -172,3 +198,7 @@ def test_config_rejects_bad_values():
         ModelConfig(refine_stride=3)
     with pytest.raises(ValueError, match="unknown model config fields"):
         ModelConfig.from_dict({"max_disparity": 192})
+    with pytest.raises(ValueError, match="guided_sigma_r"):
+        ModelConfig(guided_sigma_r=0.0)
+    with pytest.raises(ValueError, match="guided_radius"):
+        ModelConfig(guided_radius=0)

@@ -273,6 +273,20 @@ def test_local_extremes_match_numpy_and_the_condition_carries_them_after_the_det
                                local_extremes(out.disp_init[-1], (2, 4)), atol=1e-4)
 
 
+def test_the_condition_carries_the_guided_upsampling_minus_the_initial_map():
+    cfg, _, out = _smoke_condition(cond_dini_guided=True)
+    cc = (cfg.cond_channels + 3 * cfg.cond_image + len(cfg.detail_radii) * cfg.cond_dini_detail
+          + 2 * len(cfg.extreme_radii) * cfg.cond_dini_extremes)  # the channels before it
+    assert out.condition.shape[-1] == cc + 1 + 1 and out.guided.shape == out.disp_init.shape
+    np.testing.assert_allclose(out.condition[..., cc], out.guided - out.disp_init, atol=1e-4)
+    # a rearrangement of the initial map's own values, not a new map (the unit test of
+    # guided_upsample checks the values): same mean within a pixel, and not the same map
+    assert float(jnp.abs(out.guided.mean() - out.disp_init.mean())) < 1.0
+    assert float(jnp.abs(out.guided - out.disp_init).max()) > 1e-3
+    _, _, plain = _smoke_condition()
+    assert plain.guided is None and plain.condition.shape[-1] == cc + 1
+
+
 @pytest.mark.parametrize("noised", ["target", "initial"])
 def test_train_noised_chooses_what_the_forward_process_noises(noised, random_smoke_batch,
                                                               monkeypatch):
@@ -297,4 +311,47 @@ def test_train_noised_chooses_what_the_forward_process_noises(noised, random_smo
         assert ref == pytest.approx(float(m["epe_init"]), rel=1e-4) and ref > 1.0
     c.diffusion.train_noised = "gt"
     with pytest.raises(ValueError, match="train_noised"):
+        step_lib.StepSettings.from_config(c)
+
+
+@pytest.mark.parametrize("perturb, fraction", [((0.0, 0, 0.0), 0.0), ((1.0, 2, 2.0), 0.0),
+                                               ((1.0, 2, 2.0), 1.0)])
+def test_train_noised_perturbed(perturb, fraction, random_smoke_batch, monkeypatch):
+    # As above (no noise, identity U-Net): the refined map is the degraded ground truth. At
+    # zero strength it is the ground truth; at the default strengths it is off by a little
+    # (ramp, shift by <= 2 px, offset field <= 2 px); with every example taking the initial
+    # map instead (fraction 1) it is the initial map.
+    c = load_config("configs/smoke.py")
+    c.diffusion.train_noised = "perturbed"
+    c.diffusion.train_perturb = perturb
+    c.diffusion.train_perturb_initial_fraction = fraction
+    c.diffusion.train_refine_scales = (2,)
+    settings = step_lib.StepSettings.from_config(c)
+    assert settings.perturb == perturb and settings.perturb_initial_fraction == fraction
+    state = step_lib.create_train_state(c, jax.random.PRNGKey(0))
+    monkeypatch.setattr(step_lib.sched_lib, "q_sample", lambda sch, y0, j, eps: y0)
+    monkeypatch.setattr(StereoDiffuer, "denoise", lambda self, y, j, cond: y)
+    batch = random_smoke_batch()
+    _, (m, _) = jax.jit(lambda p: step_lib.compute_loss(
+        p, state.batch_stats, batch, jax.random.PRNGKey(1), settings))(state.params)
+    ref, init = float(m["epe_ref_teacher_forced"]), float(m["epe_init"])
+    if fraction == 1.0:
+        assert ref == pytest.approx(init, rel=1e-4)
+    elif perturb[0] == 0.0:
+        assert ref < 1e-3
+    else:
+        assert 0.05 < ref < 4.0 and abs(ref - init) > 0.05
+
+
+@pytest.mark.parametrize("field, value", [("train_perturb", (1.5, 2, 2.0)),
+                                          ("train_perturb", (1.0, 1.5, 2.0)),
+                                          ("train_perturb", (1.0, 2, -1.0)),
+                                          ("train_perturb", (1.0, 2)),
+                                          ("train_perturb_initial_fraction", 1.5),
+                                          ("train_perturb_initial_fraction", float("nan"))])
+def test_train_perturb_refuses_bad_values(field, value):
+    c = load_config("configs/smoke.py")
+    c.diffusion.train_noised = "perturbed"
+    c.diffusion[field] = value
+    with pytest.raises(ValueError, match=field):
         step_lib.StepSettings.from_config(c)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 
 def soft_argmin(cost: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -43,3 +44,44 @@ def normalize_disparity(d: jax.Array, max_disp: float) -> jax.Array:
 def denormalize_disparity(y: jax.Array, max_disp: float) -> jax.Array:
     """The diffusion target space -> pixels: (y + 1) D / 2."""
     return (y + 1.0) * (max_disp / 2.0)
+
+
+def guided_upsample(disp: jax.Array, image: jax.Array, sigma_r: float, radius: int = 2,
+                    sigma_s: float = 1.0) -> jax.Array:
+    """Joint bilateral upsampling of [B, h, w] disparities (plane units) to the size of
+    `image` [B, H, W, C], values scaled by W / w like `upsample_disparity`.
+
+    Each full-resolution pixel p averages the low-resolution samples q within `radius`
+    samples of it, weighted by exp(-|p - q|^2 / 2 sigma_s^2) (distance in low-resolution
+    samples, between p's position (x + 0.5) / f - 0.5 and q's centre) times
+    exp(-|I(p) - I_q|^2 / 2 sigma_r^2), I_q the image averaged over q's f x f block. A depth
+    step between two differently coloured surfaces stays a step (bilinear upsampling makes a
+    ramp f px wide of it); inside a surface the samples agree and nothing changes. The
+    weights do not depend on the disparities (no gradient flows into the image); a pixel
+    whose colour matches none of its samples falls back to bilinear upsampling.
+    """
+    B, h, w = disp.shape
+    H, W = image.shape[1:3]
+    if H % h or W % w or H // h != W // w:
+        raise ValueError(f"guided upsampling needs one integer factor from {h} x {w} to "
+                         f"{H} x {W}")
+    f = H // h
+    img = jax.lax.stop_gradient(image.astype(jnp.float32))
+    img_lo = img.reshape(B, h, f, w, f, -1).mean(axis=(2, 4))
+    ys, xs = (np.arange(H) + 0.5) / f - 0.5, (np.arange(W) + 0.5) / f - 0.5
+    yc, xc = np.floor(ys + 0.5).astype(np.int32), np.floor(xs + 0.5).astype(np.int32)
+    fallback = 1e-6
+    num = fallback * resize_map(disp, H, W)
+    den = jnp.full((B, H, W), fallback, jnp.float32)
+    for dy in range(-radius, radius + 1):
+        qy = np.clip(yc + dy, 0, h - 1)
+        for dx in range(-radius, radius + 1):
+            qx = np.clip(xc + dx, 0, w - 1)
+            spatial = np.exp(-((ys - qy)[:, None] ** 2 + (xs - qx)[None, :] ** 2)
+                             / (2.0 * sigma_s ** 2)).astype(np.float32)
+            rows = (slice(None), qy[:, None], qx[None, :])
+            colour = jnp.sum((img - img_lo[rows]) ** 2, axis=-1)
+            wgt = spatial[None] * jnp.exp(-colour / (2.0 * sigma_r ** 2))
+            num = num + wgt * disp[rows]
+            den = den + wgt
+    return num / den * (W / w)

@@ -29,6 +29,7 @@ from stereodiff_jax.models.refiners import REFINEMENTS, CNNRefiner, ConvGRURefin
 from stereodiff_jax.models.layers import REMAT_POLICIES
 from stereodiff_jax.models.regression import (
     denormalize_disparity,
+    guided_upsample,
     normalize_disparity,
     resize_map,
     soft_argmin,
@@ -94,6 +95,15 @@ class ModelConfig:
     # without them, -> 8.211 with them (non-edge 1.023 -> 0.912 / 0.848).
     cond_dini_extremes: bool = False
     extreme_radii: tuple = (4,)
+    # Ours, off in the paper's config (issue 7): the initial map upsampled by joint bilateral
+    # upsampling guided by the left image (`regression.guided_upsample`), as one channel
+    # guided - D_ini in pixels at the U-Net's resolution. The initial map itself stays the
+    # paper's bilinear upsampling; this hands the refinement where each depth step lies
+    # within the ramp bilinear upsampling makes of it (the ground truth through H/4 and back
+    # loses 6.3 px of edge EPE on held-out crops). sigma_r in the image's [-1, 1] units.
+    cond_dini_guided: bool = False
+    guided_sigma_r: float = 0.15
+    guided_radius: int = 2
     # The diffusion condition (issue 8, the paper's "diffusion without SAP" row):
     # "dini_and_cprime" (the paper: C' and norm(D_ini)) or "dini_only" (no SAP, no
     # cross-attention: the U-Net sees norm(D_ini), and the image with cond_image).
@@ -156,6 +166,12 @@ class ModelConfig:
                              f"{self.condition!r}")
         if self.target not in ("disparity", "residual"):
             raise ValueError(f"target must be 'disparity' or 'residual', got {self.target!r}")
+        if not (isinstance(self.guided_sigma_r, (int, float)) and self.guided_sigma_r > 0):
+            raise ValueError(f"guided_sigma_r must be a positive number (image units), got "
+                             f"{self.guided_sigma_r!r}")
+        if not (isinstance(self.guided_radius, int) and self.guided_radius >= 1):
+            raise ValueError(f"guided_radius must be an integer >= 1 (low-resolution samples), "
+                             f"got {self.guided_radius!r}")
         if not self.residual_scale > 0:
             raise ValueError(f"residual_scale must be positive (px), got {self.residual_scale}")
         if (not isinstance(self.condition_grad_scale, (int, float))
@@ -205,10 +221,12 @@ class StereoOutputs:
 
     disp_init: jax.Array  # [K, B, H, W] initial disparities (K = model.scales), px, k=0 coarsest
     confidence: tuple  # K arrays [B, H/2^(s+1), W/2^(s+1)]: peak probability per scale
-    condition: jax.Array  # [K, B, H/r, W/r, Cc]: Cat(C'^k, [left], [detail], [extremes], [warp],
-    # norm(D_ini^k))
+    condition: jax.Array  # [K, B, H/r, W/r, Cc]: Cat(C'^k, [left], [detail], [extremes],
+    # [guided - D_ini], [warp], norm(D_ini^k))
     saliency: Optional[jax.Array]  # [B, H/4, W/4, sap_channels]: the SAP map S of the left
     # image (None with condition="dini_only")
+    guided: Optional[jax.Array] = None  # [K, B, H, W] px: the initial maps through guided
+    # upsampling (model.cond_dini_guided), else None
 
 
 class StereoDiffuer(nn.Module):
@@ -264,12 +282,15 @@ class StereoDiffuer(nn.Module):
                                            avg_pool(cr, f), dk, c.num_groups))
         costs = coarse_to_fine(self.gammas, volumes, train)
 
-        disp_init, conf = [], []
+        disp_init, conf, guided = [], [], []
         for cost in costs:
             d, p = soft_argmin(cost)
             disp_init.append(upsample_disparity(d, H, W))
             conf.append(p)
+            if c.cond_dini_guided:
+                guided.append(guided_upsample(d, left, c.guided_sigma_r, c.guided_radius))
         disp_init = jnp.stack(disp_init)  # [K, B, H, W]
+        guided = jnp.stack(guided) if guided else None
 
         hr, wr = H // c.refine_stride, W // c.refine_stride
         parts, s = [], None
@@ -307,6 +328,11 @@ class StereoDiffuer(nn.Module):
         if c.cond_dini_extremes:
             d_px = resize_map(dini.reshape(K * B, H, W), hr, wr)
             parts.append(local_extremes(d_px, c.extreme_radii).reshape(K, B, hr, wr, -1))
+        if c.cond_dini_guided:
+            g_px = scale_gradient(jax.lax.stop_gradient(guided) if c.stop_grad_dini else guided,
+                                  c.condition_grad_scale)
+            diff = resize_map((g_px - dini).reshape(K * B, H, W), hr, wr)
+            parts.append(diff.reshape(K, B, hr, wr, 1))
         if c.cond_warp:
             lr_ = resize_map(left.astype(jnp.float32), hr, wr)
             rr_ = resize_map(right.astype(jnp.float32), hr, wr)
@@ -316,7 +342,7 @@ class StereoDiffuer(nn.Module):
             parts.append(lr_[None] - warped)
         condition = jnp.concatenate(parts + [dnorm], axis=-1)  # norm(D_ini) stays last
         return StereoOutputs(disp_init=disp_init, confidence=tuple(conf), condition=condition,
-                             saliency=s)
+                             saliency=s, guided=guided)
 
     def init_all(self, left, right, train: bool = False):
         """Runs both methods once, so `init` creates every variable."""
