@@ -52,6 +52,7 @@ def get_config() -> ml_collections.ConfigDict:
     m.cond_dini_guided = False
     m.guided_sigma_r = 0.15
     m.guided_radius = 2
+    m.residual_base = "initial"  # the U-Net corrects norm(D_ini) (spec) or "guided" (ours)
     m.condition = "dini_and_cprime"  # or "dini_only": no SAP / C' ("diffusion without SAP")
     m.refinement = "diffusion"  # or "none" / "cnn" / "convgru" (Table "refinement strategies")
     m.norm = "batch"  # stereo-part normalisation: "batch" (GwcNet, paper) or "group" (tiny batches)

@@ -58,6 +58,14 @@ def get_config():
     # ours, issue 7): in norm(D_ini) a 1 px error is 1/32 unit, which no refiner learned to
     # read (benchmarks/refiner_probe.py, CNN refiner: 1.436 -> 1.436 px without, 1.352 with).
     m.cond_dini_detail = True
+    # ... and the initial map through joint bilateral upsampling guided by the left image, as
+    # guided - D_ini in px (ours, issue 7; the initial map itself stays bilinear, the
+    # paper's): the refinement's cue of where each depth step lies inside the 4 px ramp
+    # bilinear upsampling makes of it. Demo recipe, step 480, held-out edge / non-edge gains
+    # of the refined map over the initial one: +1.59 / +0.16, +1.25 / +0.08, +0.46 / +0.05 px
+    # (our generator / second generator / Motorcycle; seed 1: +1.74 / +0.17, +1.33 / +0.22,
+    # +0.57 / +0.05), against +0.03 / +0.09, +0.03 / +0.04, +0.01 / +0.05 without it.
+    m.cond_dini_guided = True
     # Measured and not adopted (issue 7, benchmarks/results/learning_curve_small_v3_*):
     # model.target = "residual" (residual_scale 8 px), model.cond_warp and
     # diffusion.train_sampler_chain; with all three the refinement became neutral

@@ -18,4 +18,8 @@ def get_config():
     t.ema_decay = 0.998
     t.checkpoint_every_steps = 100
     c.data.synthetic_size = 40000
+    # The shipped weights were trained before the demo recipe took the guided-upsampling cue
+    # (model.cond_dini_guided, 2026-12-17); this recipe keeps their condition, so it still
+    # reproduces them.
+    c.model.cond_dini_guided = False
     return c

@@ -37,7 +37,7 @@ REFINEMENT_FIELDS = frozenset({
     "refinement", "unet_base", "unet_mults", "unet_res_blocks", "unet_groups", "time_dim",
     "time_hidden", "residual_y0", "target", "residual_scale", "cond_image", "cond_warp",
     "cond_dini_detail", "detail_radii", "cond_dini_extremes", "extreme_radii",
-    "cond_dini_guided", "guided_sigma_r", "guided_radius",
+    "cond_dini_guided", "guided_sigma_r", "guided_radius", "residual_base",
 })
 
 

@@ -214,7 +214,8 @@ def _num(v):
 
 
 def format_tables(name: str, report: dict) -> str:
-    """The paper's tables for one dataset, rows initial / refined / SGBM."""
+    """The paper's tables for one dataset, rows initial / refined / SGBM (and guided, the
+    refinement's guided-upsampling cue alone, with model.cond_dini_guided)."""
     lines = [f"### {name} ({report['num_pairs']} pairs, {report['num_steps']} steps)", ""]
     meth = report["methods"]
 

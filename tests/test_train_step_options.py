@@ -287,6 +287,26 @@ def test_the_condition_carries_the_guided_upsampling_minus_the_initial_map():
     assert plain.guided is None and plain.condition.shape[-1] == cc + 1
 
 
+def test_residual_base_guided_starts_the_refinement_at_the_guided_map():
+    from stereodiff_jax.models.regression import normalize_disparity
+
+    c = load_config("configs/smoke.py")
+    c.model.cond_dini_guided = True
+    c.model.residual_base = "guided"
+    cfg = model_config(c)
+    v = init_model_variables(cfg, jax.random.PRNGKey(0), 64, 128)
+    left = jax.random.uniform(jax.random.PRNGKey(2), (1, 64, 128, 3), minval=-1, maxval=1)
+    model = StereoDiffuer(cfg)
+    out = model.apply(v, left, jnp.roll(left, -3, axis=2))
+    cond = out.condition[-1]
+    y0 = model.apply(v, jnp.zeros(cond.shape[:-1]), jnp.zeros((1,), jnp.int32), cond,
+                     method=StereoDiffuer.denoise)  # the U-Net's last conv is zero at init
+    np.testing.assert_allclose(y0, normalize_disparity(out.guided[-1], cfg.max_disp), atol=1e-5)
+    c.model.cond_dini_guided = False
+    with pytest.raises(ValueError, match="needs cond_dini_guided"):
+        model_config(c)
+
+
 @pytest.mark.parametrize("noised", ["target", "initial"])
 def test_train_noised_chooses_what_the_forward_process_noises(noised, random_smoke_batch,
                                                               monkeypatch):

@@ -104,6 +104,10 @@ class ModelConfig:
     cond_dini_guided: bool = False
     guided_sigma_r: float = 0.15
     guided_radius: int = 2
+    # What the U-Net's output corrects (with residual_y0): "initial" (norm(D_ini), the spec)
+    # or "guided" (ours, needs cond_dini_guided: norm of the guided upsampling, so the
+    # refinement starts from the cue and learns what is left).
+    residual_base: str = "initial"
     # The diffusion condition (issue 8, the paper's "diffusion without SAP" row):
     # "dini_and_cprime" (the paper: C' and norm(D_ini)) or "dini_only" (no SAP, no
     # cross-attention: the U-Net sees norm(D_ini), and the image with cond_image).
@@ -172,6 +176,11 @@ class ModelConfig:
         if not (isinstance(self.guided_radius, int) and self.guided_radius >= 1):
             raise ValueError(f"guided_radius must be an integer >= 1 (low-resolution samples), "
                              f"got {self.guided_radius!r}")
+        if self.residual_base not in ("initial", "guided"):
+            raise ValueError(f"residual_base must be 'initial' or 'guided', got "
+                             f"{self.residual_base!r}")
+        if self.residual_base == "guided" and not self.cond_dini_guided:
+            raise ValueError("residual_base = 'guided' needs cond_dini_guided = True")
         if not self.residual_scale > 0:
             raise ValueError(f"residual_scale must be positive (px), got {self.residual_scale}")
         if (not isinstance(self.condition_grad_scale, (int, float))
@@ -376,7 +385,12 @@ class StereoDiffuer(nn.Module):
         """
         out = self.unet(y, j, cond)
         if self.cfg.residual_y0 and self.cfg.target == "disparity":
-            out = cond[..., -1] + out
+            base = cond[..., -1]
+            if self.cfg.residual_base == "guided":
+                # the guided - D_ini channel (px) sits before the warp's 3 and norm(D_ini)
+                at = cond.shape[-1] - 2 - 3 * self.cfg.cond_warp
+                base = base + 2.0 * cond[..., at] / self.cfg.max_disp
+            out = base + out
         return out
 
 
