@@ -5,9 +5,10 @@
    Running the demo again resumes (or, when finished, skips) the training.
 2. Evaluates the final model on held-out synthetic pairs (another seed) and on the bundled
    real Middlebury 2014 Motorcycle pair, next to OpenCV SGBM, with the paper's metrics.
-3. Writes runs/demo/report.md, runs/demo/report.json (dataset -> initial / refined / sgbm ->
-   metric names of `metrics.disparity_errors`, pooled over all valid pixels; the per-region,
-   pooled and per-image details under "details") and figure PNGs.
+3. Writes runs/demo/report.md, runs/demo/report.json (dataset -> initial / refined / sgbm /
+   guided, the refinement's guided-upsampling cue alone with model.cond_dini_guided ->
+   metric names of `metrics.disparity_errors`, pooled over all valid pixels; the
+   per-region, pooled and per-image details under "details") and figure PNGs.
 """
 
 from __future__ import annotations
