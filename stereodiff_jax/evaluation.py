@@ -149,7 +149,7 @@ def evaluate_source(variables, config, source, *, name: str, num_steps: Optional
         range_check.update(s)
         pred = inference.predict(variables, s["left"], s["right"], config=config,
                                  num_steps=steps, key=key, pad_fill=pad_fill,
-                                 num_samples=max(K, 1))
+                                 num_samples=max(K, 1), with_guided="guided" in accs)
         sg = baselines.sgbm(s["left"], s["right"], max_disp=int(D)) if with_sgbm else None
         if "disp" in s:
             m = _masks(s, D, bounded)

@@ -205,14 +205,14 @@ _compiled: dict = {}
 
 
 def _compiled_predict(variables, lp, rp, key, settings: SamplerSettings, size: tuple,
-                      memory_budget: Optional[int]):
+                      memory_budget: Optional[int], with_guided: bool = False):
     """The compiled predict for these shapes, refused before it runs when XLA's own memory
     estimate of the program exceeds `memory_budget` bytes (never an out-of-memory crash)."""
     tree = jax.tree_util.tree_structure(variables)
-    k = (tree, lp.shape, key.shape, settings)
+    k = (tree, lp.shape, key.shape, settings, with_guided)
     if k not in _compiled:
         _compiled[k] = _predict_jit.lower(variables, lp, rp, key, settings=settings,
-                                          with_guided=settings.model.cond_dini_guided).compile()
+                                          with_guided=with_guided).compile()
     exe = _compiled[k]
     if memory_budget is not None:
         m = exe.memory_analysis()
@@ -251,7 +251,7 @@ def predict(variables, left: np.ndarray, right: np.ndarray, *,
             config: ml_collections.ConfigDict, num_steps: int = 4,
             key: Optional[jax.Array] = None, pad_fill: Optional[str] = None,
             memory_budget: Optional[int] = -1, num_samples: int = 1,
-            keys: Optional[jax.Array] = None) -> Prediction:
+            keys: Optional[jax.Array] = None, with_guided: bool = False) -> Prediction:
     """Predicts the disparity of a rectified pair of any size.
 
     Args:
@@ -270,6 +270,9 @@ def predict(variables, left: np.ndarray, right: np.ndarray, *,
         `samples_std` their spread (zeros for K = 1).
       keys: [K, 2] start-noise keys, overriding `key` / `num_samples` (tests: equal keys
         must give zero spread).
+      with_guided: also return the finest initial map through guided upsampling
+        (`Prediction.guided`; needs model.cond_dini_guided). Off, the compiled program is
+        the one `export` serialises.
 
     Returns:
       A `Prediction` with `refined`, `initial` and `confidence`, each [H, W] float32.
@@ -281,7 +284,8 @@ def predict(variables, left: np.ndarray, right: np.ndarray, *,
     lp, rp = jnp.asarray(lp), jnp.asarray(rp)
     keys = sample_keys(key, int(num_samples)) if keys is None else jnp.asarray(keys)
     budget = available_memory_bytes() if memory_budget == -1 else memory_budget
-    exe = _compiled_predict(variables, lp, rp, keys, settings, np.shape(left)[:2], budget)
+    exe = _compiled_predict(variables, lp, rp, keys, settings, np.shape(left)[:2], budget,
+                            with_guided=with_guided)
     outs = exe(variables, lp, rp, keys)
     r, i, c, sd, *g = [np.asarray(unpad(np.asarray(x)[0], pad), np.float32) for x in outs]
     return Prediction(refined=r, initial=i, confidence=c, samples_std=sd,

@@ -83,8 +83,9 @@ def test_outputs_have_one_structure_and_the_documented_shapes(config):
     assert ev.condition.shape == (3, 2, H, W, cfg.cond_channels + 3 * cfg.cond_image
                                   + len(cfg.detail_radii) * cfg.cond_dini_detail
                                   + 2 * len(cfg.extreme_radii) * cfg.cond_dini_extremes
-                                  + 3 * cfg.cond_warp + 1)
+                                  + cfg.cond_dini_guided + 3 * cfg.cond_warp + 1)
     assert ev.saliency.shape == (2, H // 4, W // 4, cfg.channels[3])
+    assert ev.guided.shape == ev.disp_init.shape if cfg.cond_dini_guided else ev.guided is None
     with pytest.raises(ValueError, match="multiple of 64"):
         model.apply(variables, x[:, :60], x[:, :60])
 
@@ -243,8 +244,10 @@ def test_condition_grad_scale_scales_the_condition_gradient_into_the_stereo_part
 
         grads[scale], conds[scale] = jax.jit(jax.grad(cond_sum, has_aux=True))(
             variables["params"])
-    np.testing.assert_array_equal(conds[0.25], conds[1.0])
-    np.testing.assert_array_equal(conds[0.0], conds[1.0])
+    # equal up to float32 round-off: the three programs differ, and XLA fuses (and
+    # contracts to FMAs) the guided upsampling's sums differently in each
+    np.testing.assert_allclose(conds[0.25], conds[1.0], rtol=0, atol=1e-4)
+    np.testing.assert_allclose(conds[0.0], conds[1.0], rtol=0, atol=1e-4)
     stereo = [k for k in grads[1.0] if k.startswith(("features", "gammas"))]
     assert stereo, sorted(grads[1.0])
     for k in stereo + ["sap", "cross_attention"]:
@@ -315,7 +318,10 @@ def test_refinement_listens_to_y_and_to_the_condition_after_fitting(config, fit,
     assert dep > DEPENDENCE_C_PX, dep
 
 
-SENSITIVITY_Y_PX = 0.05
+# The failure this guards against moved the output by 4.5e-5 px between y = 0 and y = the
+# target. Measured after the fixture: 0.022 px with the guided-upsampling cue in the
+# condition (2026-12-17), above 0.05 before it (the U-Net then leant on y a little more).
+SENSITIVITY_Y_PX = 0.01
 DEPENDENCE_C_PX = 0.01
 
 

@@ -93,6 +93,19 @@ def test_guided_upsampling_keeps_a_depth_step_that_bilinear_ramps():
         R.guided_upsample(d, jnp.zeros((1, 8, 12, 3)), 0.15)
 
 
+@pytest.mark.parametrize("B, h, w, f", [(2, 8, 16, 4), (1, 3, 5, 16), (2, 4, 6, 8)])
+def test_guided_upsampling_block_form_equals_the_indexed_form(B, h, w, f):
+    # The block form (for symbolic sizes in jax.export) against the indexed one (concrete
+    # sizes, every measured run), borders included: float32 round-off apart.
+    key = jax.random.PRNGKey(h * w + f)
+    d = jax.random.uniform(key, (B, h, w)) * 16.0
+    img = jax.random.uniform(jax.random.fold_in(key, 1), (B, h * f, w * f, 3), minval=-1,
+                             maxval=1)
+    a = R._guided_indexed(d, img, 0.15, 2, 1.0)
+    b = R._guided_blocks(d, img, 0.15, 2, 1.0, f)
+    np.testing.assert_allclose(a, b, atol=1e-4 * f, rtol=1e-5)
+
+
 def _conv(x, kernel, bias):
     """NumPy 'SAME' conv of NHWC x with an HWIO kernel (odd size)."""
     kh, kw = kernel.shape[:2]

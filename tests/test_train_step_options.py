@@ -211,8 +211,10 @@ def _numpy_windows(d, r):
 
 def _smoke_condition(**model_fields):
     """(model config, outputs) of the smoke config with `model_fields` set, on a random left
-    image and its copy shifted by 3 px."""
+    image and its copy shifted by 3 px. The guided-upsampling channel (on in the recipe) is
+    off unless asked for, so each test counts only the channels it names."""
     c = load_config("configs/smoke.py")
+    model_fields.setdefault("cond_dini_guided", False)
     for k, v in model_fields.items():
         setattr(c.model, k, v)
     cfg = model_config(c)
@@ -307,6 +309,18 @@ def test_residual_base_guided_starts_the_refinement_at_the_guided_map():
         model_config(c)
 
 
+def _refined_epe_of_what_is_noised(c, settings, batch, monkeypatch):
+    """(refined, initial) training EPE of the smoke config with the noise removed (q_sample
+    returns its y0) and the U-Net replaced by the identity (y0_hat = y): the refined map is
+    then whatever the forward process was given."""
+    state = step_lib.create_train_state(c, jax.random.PRNGKey(0))
+    monkeypatch.setattr(step_lib.sched_lib, "q_sample", lambda sch, y0, j, eps: y0)
+    monkeypatch.setattr(StereoDiffuer, "denoise", lambda self, y, j, cond: y)
+    _, (m, _) = jax.jit(lambda p: step_lib.compute_loss(
+        p, state.batch_stats, batch, jax.random.PRNGKey(1), settings))(state.params)
+    return float(m["epe_ref_teacher_forced"]), float(m["epe_init"])
+
+
 @pytest.mark.parametrize("noised", ["target", "initial"])
 def test_train_noised_chooses_what_the_forward_process_noises(noised, random_smoke_batch,
                                                               monkeypatch):
@@ -318,17 +332,11 @@ def test_train_noised_chooses_what_the_forward_process_noises(noised, random_smo
     c.diffusion.train_refine_scales = (2,)
     settings = step_lib.StepSettings.from_config(c)
     assert settings.noised == noised
-    state = step_lib.create_train_state(c, jax.random.PRNGKey(0))
-    monkeypatch.setattr(step_lib.sched_lib, "q_sample", lambda sch, y0, j, eps: y0)
-    monkeypatch.setattr(StereoDiffuer, "denoise", lambda self, y, j, cond: y)
-    batch = random_smoke_batch()
-    _, (m, _) = jax.jit(lambda p: step_lib.compute_loss(
-        p, state.batch_stats, batch, jax.random.PRNGKey(1), settings))(state.params)
-    ref = float(m["epe_ref_teacher_forced"])
+    ref, init = _refined_epe_of_what_is_noised(c, settings, random_smoke_batch(), monkeypatch)
     if noised == "target":
         assert ref < 1e-3
     else:
-        assert ref == pytest.approx(float(m["epe_init"]), rel=1e-4) and ref > 1.0
+        assert ref == pytest.approx(init, rel=1e-4) and ref > 1.0
     c.diffusion.train_noised = "gt"
     with pytest.raises(ValueError, match="train_noised"):
         step_lib.StepSettings.from_config(c)
@@ -348,13 +356,7 @@ def test_train_noised_perturbed(perturb, fraction, random_smoke_batch, monkeypat
     c.diffusion.train_refine_scales = (2,)
     settings = step_lib.StepSettings.from_config(c)
     assert settings.perturb == perturb and settings.perturb_initial_fraction == fraction
-    state = step_lib.create_train_state(c, jax.random.PRNGKey(0))
-    monkeypatch.setattr(step_lib.sched_lib, "q_sample", lambda sch, y0, j, eps: y0)
-    monkeypatch.setattr(StereoDiffuer, "denoise", lambda self, y, j, cond: y)
-    batch = random_smoke_batch()
-    _, (m, _) = jax.jit(lambda p: step_lib.compute_loss(
-        p, state.batch_stats, batch, jax.random.PRNGKey(1), settings))(state.params)
-    ref, init = float(m["epe_ref_teacher_forced"]), float(m["epe_init"])
+    ref, init = _refined_epe_of_what_is_noised(c, settings, random_smoke_batch(), monkeypatch)
     if fraction == 1.0:
         assert ref == pytest.approx(init, rel=1e-4)
     elif perturb[0] == 0.0:

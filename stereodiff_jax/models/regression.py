@@ -9,6 +9,8 @@ full-resolution pixels (CFNet's convention; GwcNet instead upsamples the volume)
 
 from __future__ import annotations
 
+from typing import Optional
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -47,19 +49,34 @@ def denormalize_disparity(y: jax.Array, max_disp: float) -> jax.Array:
 
 
 def guided_upsample(disp: jax.Array, image: jax.Array, sigma_r: float, radius: int = 2,
-                    sigma_s: float = 1.0) -> jax.Array:
+                    sigma_s: float = 1.0, factor: Optional[int] = None) -> jax.Array:
     """Joint bilateral upsampling of [B, h, w] disparities (plane units) to the size of
-    `image` [B, H, W, C], values scaled by W / w like `upsample_disparity`.
+    `image` [B, H, W, C] = [B, f h, f w, C], values scaled by f like `upsample_disparity`.
 
     Each full-resolution pixel p averages the low-resolution samples q within `radius`
-    samples of it, weighted by exp(-|p - q|^2 / 2 sigma_s^2) (distance in low-resolution
-    samples, between p's position (x + 0.5) / f - 0.5 and q's centre) times
-    exp(-|I(p) - I_q|^2 / 2 sigma_r^2), I_q the image averaged over q's f x f block. A depth
-    step between two differently coloured surfaces stays a step (bilinear upsampling makes a
-    ramp f px wide of it); inside a surface the samples agree and nothing changes. The
-    weights do not depend on the disparities (no gradient flows into the image); a pixel
-    whose colour matches none of its samples falls back to bilinear upsampling.
+    samples of its own block's sample (clamped at the borders), weighted by
+    exp(-|p - q|^2 / 2 sigma_s^2) (distance in low-resolution samples, between p's position
+    (x + 0.5) / f - 0.5 and q's centre) times exp(-|I(p) - I_q|^2 / 2 sigma_r^2), I_q the
+    image averaged over q's f x f block. A depth step between two differently coloured
+    surfaces stays a step (bilinear upsampling makes a ramp f px wide of it); inside a surface
+    the samples agree and nothing changes. The weights do not depend on the disparities (no
+    gradient flows into the image); a pixel whose colour matches none of its samples falls
+    back to bilinear upsampling.
+
+    With concrete sizes the samples are gathered by index arrays; with symbolic ones
+    (`jax.export` at any size; give `factor`) the same weights are computed in the f x f
+    block layout with static slices. The two agree to float32 round-off (tested), not bit
+    for bit, and the first is the one every measured run used, so it stays the default.
     """
+    sizes = tuple(disp.shape[1:]) + tuple(image.shape[1:3])
+    if all(isinstance(v, (int, np.integer)) for v in sizes):
+        return _guided_indexed(disp, image, sigma_r, radius, sigma_s)
+    if factor is None:
+        raise ValueError("guided upsampling at symbolic sizes needs the factor")
+    return _guided_blocks(disp, image, sigma_r, radius, sigma_s, int(factor))
+
+
+def _guided_indexed(disp, image, sigma_r, radius, sigma_s):
     B, h, w = disp.shape
     H, W = image.shape[1:3]
     if H % h or W % w or H // h != W // w:
@@ -85,3 +102,40 @@ def guided_upsample(disp: jax.Array, image: jax.Array, sigma_r: float, radius: i
             num = num + wgt * disp[rows]
             den = den + wgt
     return num / den * (W / w)
+
+
+def _guided_blocks(disp, image, sigma_r, radius, sigma_s, factor):
+    B, h, w = disp.shape
+    f, r = factor, int(radius)
+    img = jax.lax.stop_gradient(image.astype(jnp.float32)).reshape(B, h, f, w, f, -1)
+    img_lo = img.mean(axis=(2, 4))  # [B, h, w, C]
+    # The spatial weight of the sample e samples away from p's block (e already clamped to
+    # the map), for p at sub-position a: exp(-((a + 0.5) / f - 0.5 - e)^2 ...), tabulated in
+    # float64 for (e_y, a, e_x, b) and gathered per block row / column.
+    sub = (np.arange(f) + 0.5) / f - 0.5
+    e = np.arange(-r, r + 1)
+    d2 = ((sub[None, :, None, None] - e[:, None, None, None]) ** 2
+          + (sub[None, None, None, :] - e[None, None, :, None]) ** 2)
+    table = jnp.asarray(np.exp(-d2 / (2.0 * sigma_s ** 2)).astype(np.float32))  # [2r+1, f, 2r+1, f]
+    iy, ix = jnp.arange(h), jnp.arange(w)
+    pad = ((0, 0), (r, r), (r, r))
+    dpad = jnp.pad(disp, pad, mode="edge")
+    ipad = jnp.pad(img_lo, pad + ((0, 0),), mode="edge")
+    fallback = 1e-6
+    num = fallback * resize_map(disp, h * f, w * f).reshape(B, h, f, w, f)
+    den = jnp.full((B, h, f, w, f), fallback, jnp.float32)
+    for dy in range(-r, r + 1):
+        ey = jnp.clip(dy, -iy, h - 1 - iy) + r  # [h]: the clamped offset, as a table row
+        for dx in range(-r, r + 1):
+            ex = jnp.clip(dx, -ix, w - 1 - ix) + r
+            spatial = table[ey[:, None, None, None], jnp.arange(f)[None, :, None, None],
+                            ex[None, None, :, None], jnp.arange(f)[None, None, None, :]]
+            iq = jax.lax.slice_in_dim(jax.lax.slice_in_dim(ipad, r + dy, r + dy + h, axis=1),
+                                      r + dx, r + dx + w, axis=2)  # [B, h, w, C]
+            dq = jax.lax.slice_in_dim(jax.lax.slice_in_dim(dpad, r + dy, r + dy + h, axis=1),
+                                      r + dx, r + dx + w, axis=2)  # [B, h, w]
+            colour = jnp.sum((img - iq[:, :, None, :, None, :]) ** 2, axis=-1)
+            wgt = spatial[None] * jnp.exp(-colour / (2.0 * sigma_r ** 2))
+            num = num + wgt * dq[:, :, None, :, None]
+            den = den + wgt
+    return (num / den).reshape(B, h * f, w * f) * f

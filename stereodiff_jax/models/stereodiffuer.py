@@ -292,12 +292,13 @@ class StereoDiffuer(nn.Module):
         costs = coarse_to_fine(self.gammas, volumes, train)
 
         disp_init, conf, guided = [], [], []
-        for cost in costs:
+        for k, cost in enumerate(costs):
             d, p = soft_argmin(cost)
             disp_init.append(upsample_disparity(d, H, W))
             conf.append(p)
-            if c.cond_dini_guided:
-                guided.append(guided_upsample(d, left, c.guided_sigma_r, c.guided_radius))
+            if c.cond_dini_guided:  # scale k is H / (4 2^(K-1-k)); the factor is static
+                guided.append(guided_upsample(d, left, c.guided_sigma_r, c.guided_radius,
+                                              factor=4 * 2 ** (K - 1 - k)))
         disp_init = jnp.stack(disp_init)  # [K, B, H, W]
         guided = jnp.stack(guided) if guided else None
 
