@@ -14,6 +14,10 @@ it. The three degradations follow the initial map's errors: the ramp bilinear up
 H/4 makes of every depth step (blend towards the map pooled x4 and upsampled back), depth
 edges displaced sideways (a horizontal shift of the whole map by a whole number of pixels),
 and smooth offsets (a Gaussian field on a coarse grid, upsampled bilinearly).
+
+Measured in the frozen-stereo probe (benchmarks/diffusion_probe.py --modes perturbed) and not
+adopted: the U-Net trusts such a y as it trusts the noised target, and its reverse chain adds
+error (1 / 2 / 4 steps 1.403 / 1.442 / 1.555 px from an initial 1.522).
 """
 
 from __future__ import annotations

@@ -29,7 +29,6 @@ from stereodiff_jax.losses import stereodiffuer_loss, training_valid_mask
 from stereodiff_jax.models.cost_volume import avg_pool
 from stereodiff_jax.models.refiners import update_weights
 from stereodiff_jax.models.regression import denormalize_disparity, resize_map
-from stereodiff_jax.perturbation import perturb_disparity
 from stereodiff_jax.models.stereodiffuer import (
     ModelConfig,
     StereoDiffuer,
@@ -38,6 +37,7 @@ from stereodiff_jax.models.stereodiffuer import (
     init_model_variables,
     initial_target,
 )
+from stereodiff_jax.perturbation import perturb_disparity
 
 
 class TrainState(train_state.TrainState):
@@ -143,6 +143,7 @@ def _non_negative(t: ml_collections.ConfigDict, field: str) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= 0:
         raise ValueError(f"train.{field} must be a number >= 0, got {value!r}")  # NaN too
     return float(value)
+
 
 def _perturb_strengths(value) -> tuple:
     """diffusion.train_perturb (ramp_max in [0, 1], shift_px an integer >= 0, offset_px >= 0)
@@ -390,7 +391,9 @@ def compute_loss(params, batch_stats, batch, key, settings: StepSettings, train:
         # U-Net learns to ignore it (the sampler's steps then do nothing). Here y holds the
         # ground truth degraded as an estimate is wrong (the x4 upsampling ramp, edges
         # shifted sideways, a smooth offset; random strengths per example): close to the
-        # target but never it, so the U-Net learns to improve the map it is given.
+        # target but never it, so the U-Net learns to improve the map it is given. Measured
+        # in the frozen-stereo probe and not adopted: like "target", it trusts y and its
+        # chain adds error (1 / 4 steps 1.403 / 1.555 px against 1.367 / 1.368 for "initial").
         d_ini = jax.lax.stop_gradient(dini)
         filled = jnp.where(valid[None], jnp.clip(jnp.where(valid, gt, 0.0), 0.0,
                                                  cfg.max_disp)[None], d_ini)
