@@ -77,6 +77,15 @@ def _normalise(v):
     return json.loads(json.dumps(v, default=list))
 
 
+def _default_diffusion() -> dict:
+    """configs/default.py's diffusion section ({} where the configs package is missing)."""
+    try:
+        from configs import default
+    except ImportError:
+        return {}
+    return _normalise(default.get_config().diffusion.to_dict())
+
+
 def config_differences(saved: dict, current: dict, ignore_model: frozenset = frozenset()
                        ) -> list[str]:
     """'section.field: saved != current' for every architecture/schedule difference (model
@@ -85,9 +94,12 @@ def config_differences(saved: dict, current: dict, ignore_model: frozenset = fro
 
     from stereodiff_jax.models.stereodiffuer import ModelConfig
 
-    # A model field added after a checkpoint was written reads as its default there.
+    # A field added after a checkpoint was written reads as its default there (the model's
+    # dataclass defaults; the diffusion section's from configs/default.py, where every switch
+    # added later defaults to the behaviour before it).
     defaults = {"model": _normalise({f.name: f.default for f in dataclasses.fields(ModelConfig)
-                                     if f.default is not dataclasses.MISSING})}
+                                     if f.default is not dataclasses.MISSING}),
+                "diffusion": _default_diffusion()}
     diffs = []
     for sec in COMPATIBILITY_SECTIONS:
         a, b = _normalise(saved.get(sec, {})), _normalise(current.get(sec, {}))

@@ -377,3 +377,22 @@ def test_model_fields_added_after_a_checkpoint_read_as_their_defaults():
     current["model"]["condition"] = "dini_only"
     assert config_differences(saved, current) == [
         "model.condition: checkpoint 'dini_and_cprime' != config 'dini_only'"]
+
+
+def test_diffusion_fields_added_after_a_checkpoint_read_as_the_default_configs():
+    # weights/small_synthetic was written before diffusion.train_perturb existed: with the
+    # field at configs/default.py's value it still loads; at another value it is refused.
+    from configs import default
+    from stereodiff_jax.checkpoint import config_differences
+
+    d = default.get_config().diffusion
+    saved = {"model": {}, "diffusion": {"num_timesteps": 1000}}
+    current = {"model": {}, "diffusion": {"num_timesteps": 1000,
+                                          "train_perturb": list(d.train_perturb),
+                                          "train_perturb_initial_fraction":
+                                              d.train_perturb_initial_fraction}}
+    assert config_differences(saved, current) == []
+    current["diffusion"]["train_perturb_initial_fraction"] = 0.5
+    assert config_differences(saved, current) == [
+        "diffusion.train_perturb_initial_fraction: checkpoint "
+        f"{d.train_perturb_initial_fraction!r} != config 0.5"]
