@@ -96,8 +96,8 @@ def test_bfloat16_runs_convolutions_in_bfloat16_and_the_sampler_in_float32():
 
 
 # predict of the shipped weights on the bundled Motorcycle pair (quarter size, 185 x 125),
-# bfloat16 vs float32. Measured on this CPU: mean |bf16 - f32| 0.027 px, EPE 2.080 vs
-# 2.061 px.
+# bfloat16 vs float32. Measured on this CPU: mean |bf16 - f32| 0.021 px, EPE 2.509 vs
+# 2.514 px (the weights shipped since 2026-12-17; the earlier ones: 0.027 px, 2.080 vs 2.061).
 PREDICT_MEAN_ABS_PX = 0.15
 PREDICT_EPE_DELTA_PX = 0.1
 

@@ -63,12 +63,14 @@ def guided_upsample(disp: jax.Array, image: jax.Array, sigma_r: float, radius: i
     gradient flows into the image); a pixel whose colour matches none of its samples falls
     back to bilinear upsampling.
 
-    With concrete sizes the samples are gathered by index arrays; with symbolic ones
-    (`jax.export` at any size; give `factor`) the same weights are computed in the f x f
-    block layout with static slices. The two agree to float32 round-off (tested), not bit
-    for bit, and the first is the one every measured run used, so it stays the default.
+    With concrete shapes the samples are gathered by index arrays; with any symbolic
+    dimension (`jax.export`, whose batch is always symbolic; give `factor`) the same weights
+    are computed in the f x f block layout with static slices. The two agree to float32
+    round-off (tested), not bit for bit, and the first is the one every measured run used,
+    so it stays the default. (The index arrays would be constants of an exported program:
+    113 MiB of them at 768 x 512.)
     """
-    sizes = tuple(disp.shape[1:]) + tuple(image.shape[1:3])
+    sizes = tuple(disp.shape) + tuple(image.shape[1:3])
     if all(isinstance(v, (int, np.integer)) for v in sizes):
         return _guided_indexed(disp, image, sigma_r, radius, sigma_s)
     if factor is None:
