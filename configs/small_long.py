@@ -1,5 +1,6 @@
-"""The longer CPU recipe behind the shipped weights (weights/small_synthetic): configs/small.py
-trained for 1,100 steps (about 30-45 minutes on 2 CPU cores) instead of the demo's 480.
+"""The longer CPU recipe, stage 1 of the shipped weights (weights/small_synthetic; stage 2 is
+configs/small_long_refine.py): configs/small.py trained for 1,100 steps (about 30-45 minutes
+on 2 CPU cores) instead of the demo's 480, without the guided-upsampling cue.
 
     python benchmarks/learning_curve.py --config configs/small_long.py --minutes 48 \
         --workdir runs/curve_long_v4 --out benchmarks/results/learning_curve_small_long

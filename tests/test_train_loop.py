@@ -380,8 +380,9 @@ def test_model_fields_added_after_a_checkpoint_read_as_their_defaults():
 
 
 def test_diffusion_fields_added_after_a_checkpoint_read_as_the_default_configs():
-    # weights/small_synthetic was written before diffusion.train_perturb existed: with the
-    # field at configs/default.py's value it still loads; at another value it is refused.
+    # the weights shipped until 2026-12-17 were written before diffusion.train_perturb
+    # existed: with the field at configs/default.py's value they still load (stage 2 of the
+    # shipped weights started from them); at another value they are refused.
     from configs import default
     from stereodiff_jax.checkpoint import config_differences
 
