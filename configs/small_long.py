@@ -19,8 +19,8 @@ def get_config():
     t.ema_decay = 0.998
     t.checkpoint_every_steps = 100
     c.data.synthetic_size = 40000
-    # The shipped weights were trained before the demo recipe took the guided-upsampling cue
-    # (model.cond_dini_guided, 2026-12-17); this recipe keeps their condition, so it still
-    # reproduces them.
+    # Stage 1 of the shipped weights was trained before the demo recipe took the
+    # guided-upsampling cue (model.cond_dini_guided, 2026-12-17); this recipe keeps its
+    # condition, so it still reproduces it. Stage 2 adds the cue.
     c.model.cond_dini_guided = False
     return c
