@@ -79,7 +79,10 @@ def _jax_worker(args):
         return jax.grad(loss)(v["params"])
 
     progs = {}
-    info = {"framework": "jax", "jax": jax.__version__, "impl": impl, "conv2d_impl": impl2d}
+    from stereodiff_jax import host_memory
+
+    info = {"framework": "jax", "jax": jax.__version__, "impl": impl, "conv2d_impl": impl2d,
+            "malloc_settings": dict(host_memory.applied)}
     for name, fn in (("forward", fwd), ("train_step", step)):
         t = time.perf_counter()
         compiled = jax.jit(fn).lower(variables, left, right).compile()
@@ -146,7 +149,10 @@ def _torch_worker(args):
         return loss
 
     progs = {"forward": fwd, "train_step": step}
+    from stereodiff_jax import host_memory
+
     info = {"framework": "torch", "torch": torch.__version__, "layout": args.torch_layout,
+            "malloc_settings": dict(host_memory.applied),
             "threads": torch.get_num_threads()}
     for name in progs:  # warm-up (oneDNN primitive creation)
         t = time.perf_counter()
@@ -354,11 +360,14 @@ def _jax_profile(progs, args, out_dir):
 # JAX worker environments (--jax_variants): the package's XLA:CPU defaults ("package"),
 # without them ("ynnpack"), or with the convolutions on oneDNN (stereodiff_jax/onednn.py,
 # pip install -e '.[onednn]'): all of them ("onednn": conv3d_impl and conv2d_impl) or the
-# 3-D ones only ("onednn3d"). _IMPL_ENV overrides --impl.
+# 3-D ones only ("onednn3d"); "onednn_glibc" is "onednn" without the package's malloc
+# settings (stereodiff_jax/host_memory.py), on glibc's defaults. _IMPL_ENV overrides --impl.
 _IMPL_ENV, _CONV2D_ENV = "STEREODIFF_BENCH_IMPL", "STEREODIFF_BENCH_CONV2D"
+_MALLOC_ENV = "STEREODIFF_MALLOC_DEFAULTS"
 JAX_VARIANTS = {"package": {}, "ynnpack": {"STEREODIFF_XLA_DEFAULTS": "0"},
                 "onednn": {_IMPL_ENV: "onednn", _CONV2D_ENV: "onednn"},
-                "onednn3d": {_IMPL_ENV: "onednn"}}
+                "onednn3d": {_IMPL_ENV: "onednn"},
+                "onednn_glibc": {_IMPL_ENV: "onednn", _CONV2D_ENV: "onednn", _MALLOC_ENV: "0"}}
 
 
 class _Worker:
@@ -412,6 +421,9 @@ def main(argv=None):
                     help="the small config's training crop: configs/small.py, batch 2, 128 x 256")
     ap.add_argument("--impl", default="fast", help="our conv3d_impl (fast | lax | onednn)")
     ap.add_argument("--torch_layout", default="channels_last", choices=("channels_last", "default"))
+    ap.add_argument("--torch_malloc", default="glibc", choices=("glibc", "package"),
+                    help="PyTorch worker's malloc: glibc's defaults, or the package's settings "
+                         "(stereodiff_jax/host_memory.py)")
     ap.add_argument("--rounds", type=int, default=5, help="alternations of JAX and PyTorch")
     ap.add_argument("--repeats", type=int, default=3, help="calls per turn (median taken)")
     ap.add_argument("--programs", default="forward,train_step")
@@ -454,7 +466,10 @@ def main(argv=None):
         raise SystemExit(f"--jax_variants: unknown {sorted(unknown)}")
     # One JAX worker at a time: an idle second JAX process (its retained heap) slowed the
     # running one's training step two-fold here. PyTorch's worker stays for all variants.
-    tw = _Worker(args.torch_python, "torch", args)
+    # PyTorch runs on glibc's malloc defaults, as its users run it, unless --torch_malloc
+    # package gives it our settings too (its worker imports stereodiff_jax for the config).
+    tw = _Worker(args.torch_python, "torch", args,
+                 {_MALLOC_ENV: "1" if args.torch_malloc == "package" else "0"})
     report["torch"], report["jax"] = tw.info, {}
     programs = [p for p in args.programs.split(",") if p]
     times = {p: {"torch": []} for p in programs}

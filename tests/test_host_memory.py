@@ -1,0 +1,75 @@
+"""The package's malloc settings (stereodiff_jax/host_memory.py): when they apply, and that
+they stop XLA:CPU's large per-call buffers from being faulted in again on every call."""
+
+import json
+import os
+import statistics
+import subprocess
+import sys
+
+import pytest
+
+from stereodiff_jax import host_memory
+
+_REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def test_settings_respect_the_user_and_the_platform():
+    assert host_memory.skip_reason({}, plugins=["numpy", "jax"]) is None
+    assert host_memory.skip_reason({"JAX_PLATFORMS": "cpu"}, plugins=["jax_cuda12_plugin"]) is None
+    cases = {
+        "STEREODIFF_MALLOC_DEFAULTS=0": ({"STEREODIFF_MALLOC_DEFAULTS": "0"}, []),
+        "GLIBC_TUNABLES": ({"GLIBC_TUNABLES": "glibc.malloc.arena_max=4"}, []),
+        "MALLOC_ARENA_MAX": ({"MALLOC_ARENA_MAX": "2"}, []),
+        "JAX_PLATFORMS=cuda": ({"JAX_PLATFORMS": "cuda"}, []),
+        "jax_cuda12_plugin": ({}, ["numpy", "jax_cuda12_plugin"]),
+    }
+    for expected, (env, plugins) in cases.items():
+        reason = host_memory.skip_reason(env, plugins=plugins)
+        assert reason is not None and expected.split("=")[0] in reason, (env, reason)
+    # Unrelated glibc tunables leave malloc to us.
+    assert host_memory.skip_reason({"GLIBC_TUNABLES": "glibc.rtld.optional_static_tls=512"},
+                                   plugins=[]) is None
+
+
+_PROBE = r"""
+import json, resource, sys
+import stereodiff_jax
+from stereodiff_jax import host_memory
+import jax, jax.numpy as jnp
+f = jax.jit(lambda x: jnp.sin(x) * 2.0 + 1.0)  # a 128 MiB output, allocated on every call
+x = jnp.ones((32 * 1024 * 1024,), jnp.float32)
+faults = []
+for _ in range(24):
+    r0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    y = f(x)
+    y.block_until_ready()
+    faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - r0)
+    del y
+print(json.dumps({"applied": host_memory.applied, "faults": faults}))
+
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc malloc only")
+def test_large_buffers_are_reused_instead_of_faulted_in_on_every_call():
+    def probe(extra_env):
+        env = {k: v for k, v in os.environ.items()
+               if k not in ("GLIBC_TUNABLES", "JAX_PLATFORMS") and not k.startswith("MALLOC_")}
+        env.update(extra_env, PYTHONPATH=_REPO)
+        out = subprocess.run([sys.executable, "-c", _PROBE], env=env, capture_output=True,
+                             text=True, timeout=300)
+        assert out.returncode == 0, out.stderr[-2000:]
+        return json.loads(out.stdout.strip().splitlines()[-1])
+
+    on, off = probe({}), probe({"STEREODIFF_MALLOC_DEFAULTS": "0"})
+    if not on["applied"]:
+        pytest.skip("not glibc: the settings do not apply here")
+    assert on["applied"] == {"M_ARENA_MAX": 1, "M_MMAP_MAX": 0, "M_TRIM_THRESHOLD": -1}
+    assert off["applied"] == {}
+    pages = 32 * 1024 * 1024 * 4 // 4096  # 32,768 pages of 4 KiB in the output
+    # Without the settings every call maps the output afresh and touches each page. With
+    # them the heap grows for a few calls before its freed blocks are taken again (for 2 to
+    # 12 calls in the runs here), then the calls reuse its pages: most fault nothing.
+    assert min(off["faults"][1:]) > pages // 2, off
+    assert statistics.median(on["faults"][1:]) < pages // 20, on
