@@ -6,7 +6,7 @@ thread's own arena, and an arena's heap holds at most 64 MiB, so anything bigger
 `mmap` that `free` unmaps again: every call of a program with a large temp buffer faults all
 of its pages in, zero-filled by the kernel, one 4 KiB page at a time. The small config's
 stereo-part training step (batch 2, 128 x 256) has a 207 MiB temp buffer: 53,000 page faults
-and about 0.2 s of system time per call, against 0.9-1.0 s of wall time (issue 12; measured
+and about 0.2 s of system time per call, against 0.9-1.3 s of wall time (issue 12; measured
 with `resource.getrusage` around the compiled step, and traced to this `mmap` with gdb).
 
 Three settings, through `mallopt`, keep that memory in the process instead:
@@ -16,8 +16,8 @@ Three settings, through `mallopt`, keep that memory in the process instead:
                          ("-1 disables trimming completely", mallopt(3)).
 The next calls then reuse the same pages: no faults, and the step is faster by about the
 system time it saved (benchmarks/compare_pytorch.py, variants "onednn" and "onednn_glibc").
-The costs: freed memory stays resident until the process exits, and the heap holds the
-holes between buffers that PjRt frees asynchronously, so the peak RSS grows (the same
+The costs: freed memory stays resident until the process exits, and the heap grows to room
+for several buffers before it reuses freed ones, so the peak RSS grows (the same
 stereo-part training steps, maximum RSS over a process that compiles and runs the step:
 1,313 vs 1,238 MiB in the small config, 6,686 vs 4,491 MiB in the full config at 256 x 512,
 whose temp buffer is 2.5 GiB); and every thread takes one arena's lock, which could slow a
@@ -51,7 +51,7 @@ applied: dict = {}
 
 def skip_reason(environ=os.environ, plugins=None) -> str | None:
     """Why the settings would not be applied in a process with this environment (None: they
-    would). `plugins`: installed distribution names (default: read from the environment)."""
+    would). `plugins`: importable top-level module names (default: those on sys.path)."""
     if environ.get(DISABLE_ENV, "1") == "0":
         return f"{DISABLE_ENV}=0"
     if not sys.platform.startswith("linux"):
