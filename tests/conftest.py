@@ -6,6 +6,10 @@
 import os
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+# The package's malloc settings (stereodiff_jax/host_memory.py) speed up repeated calls of
+# big programs; the tests compile many small ones, which ran ~7 % slower with them
+# (tests/test_layers.py, two runs each way). tests/test_host_memory.py checks them itself.
+os.environ.setdefault("STEREODIFF_MALLOC_DEFAULTS", "0")
 
 import atexit  # noqa: E402
 import shutil  # noqa: E402

@@ -55,7 +55,8 @@ print(json.dumps({"applied": host_memory.applied, "faults": faults}))
 def test_large_buffers_are_reused_instead_of_faulted_in_on_every_call():
     def probe(extra_env):
         env = {k: v for k, v in os.environ.items()
-               if k not in ("GLIBC_TUNABLES", "JAX_PLATFORMS") and not k.startswith("MALLOC_")}
+               if k not in ("GLIBC_TUNABLES", "JAX_PLATFORMS", host_memory.DISABLE_ENV)
+               and not k.startswith("MALLOC_")}
         env.update(extra_env, PYTHONPATH=_REPO)
         out = subprocess.run([sys.executable, "-c", _PROBE], env=env, capture_output=True,
                              text=True, timeout=300)
