@@ -47,7 +47,6 @@ for _ in range(24):
     faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - r0)
     del y
 print(json.dumps({"applied": host_memory.applied, "faults": faults}))
-
 """
 
 
