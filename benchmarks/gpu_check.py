@@ -150,6 +150,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--steps", default="1,2,4,8,12")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--skip", default="", help="comma list: predict, train_step")
+    ap.add_argument("--dtypes", default="float32,bfloat16",
+                    help="comma list: float32 (predict and the plain training step), bfloat16 "
+                         "(predict and the 24 GB setting's bfloat16 + remat step)")
     ap.add_argument("--config", default=None,
                     help="another config (e.g. small, to compare the dtypes on a CPU)")
     ap.add_argument("--predict_hw", default=None, help="H,W of the predicted frame")
@@ -159,6 +162,9 @@ def main(argv=None) -> dict:
                     help="config override, e.g. --set model.conv3d_impl=fast (repeatable)")
     args = ap.parse_args(argv)
     skip = {s for s in args.skip.split(",") if s}
+    dtypes = [s for s in args.dtypes.split(",") if s]
+    if not dtypes or set(dtypes) - {"float32", "bfloat16"}:
+        ap.error(f"--dtypes {args.dtypes!r}: give float32 and/or bfloat16")
     steps = [int(s) for s in args.steps.split(",") if s]
     if args.tiny:
         config = load_config("smoke")
@@ -187,10 +193,13 @@ def main(argv=None) -> dict:
 
     write()
     if "predict" not in skip:
-        report["predict"] = check_predict(config, predict_hw, steps, args.repeats)
+        report["predict"] = check_predict(config, predict_hw, steps, args.repeats, dtypes)
         write()
     if "train_step" not in skip:
-        report["train_step"] = check_train_step(config, train_batch, train_hw, args.repeats)
+        settings = [s for s in TRAIN_SETTINGS
+                    if s[1].get("compute_dtype", "float32") in dtypes]
+        report["train_step"] = check_train_step(config, train_batch, train_hw, args.repeats,
+                                                settings)
         write()
     print(f"wrote {args.out}")
     return report

@@ -226,21 +226,30 @@ def make_optimizer(config: ml_collections.ConfigDict) -> optax.GradientTransform
 
 
 def create_train_state(config: ml_collections.ConfigDict, key: jax.Array) -> TrainState:
-    """Initialises parameters at the config's crop size and the Adam state."""
+    """Initialises parameters at the config's crop size and the Adam state.
+
+    One compiled program: built op by op, the optimiser's zeros and the EMA's copies would
+    each compile a small program per parameter shape (about 200 compiles for the smoke
+    config, a few seconds of a run's start)."""
     cfg = model_config(config)
     h, w = config.train.crop_size
-    variables = init_model_variables(cfg, key, int(h), int(w))
     ema = float(config.train.get("ema_decay", 0.0)) > 0
-    state = TrainState.create(
-        apply_fn=StereoDiffuer(cfg).apply,
-        params=variables["params"],
-        batch_stats=variables.get("batch_stats", {}),  # {} (not FrozenDict): what apply returns
-        tx=make_optimizer(config),
-        ema_params=jax.tree_util.tree_map(jnp.copy, variables["params"]) if ema else None,
-    )
-    # A strong int32 step: TrainState.create's Python 0 is weakly typed, the step after
-    # apply_gradients is not, and the jitted step would compile twice.
-    return state.replace(step=jnp.asarray(0, jnp.int32))
+    tx = make_optimizer(config)
+
+    def build(key):
+        variables = init_model_variables(cfg, key, int(h), int(w))
+        state = TrainState.create(
+            apply_fn=StereoDiffuer(cfg).apply,
+            params=variables["params"],
+            batch_stats=variables.get("batch_stats", {}),  # {} (not FrozenDict): what apply returns
+            tx=tx,
+            ema_params=jax.tree_util.tree_map(jnp.copy, variables["params"]) if ema else None,
+        )
+        # A strong int32 step: TrainState.create's Python 0 is weakly typed, the step after
+        # apply_gradients is not, and the jitted step would compile twice.
+        return state.replace(step=jnp.asarray(0, jnp.int32))
+
+    return jax.jit(build)(key)
 
 
 def start_from(state: TrainState, variables: dict, fresh: tuple = ()) -> TrainState:

@@ -26,11 +26,17 @@ jax.config.update("jax_num_cpu_devices", 2)
 # Tests check numbers, not speed: skip most of XLA's optimisation passes to compile faster.
 jax.config.update("jax_disable_most_optimizations", True)
 
-# One persistent compilation cache for the session: a program two tests build alike (the
-# smoke training step of gpu_check --tiny and of the mixed-precision test) compiles once.
-_CACHE = tempfile.mkdtemp(prefix="stereodiff_xla_cache_")
-atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
-jax.config.update("jax_compilation_cache_dir", _CACHE)
+# One persistent compilation cache for the whole run, shared by the pytest workers
+# (pytest-xdist starts them with the controller's environment) and by the subprocesses the
+# tests start (they inherit the variables below): a program built alike twice compiles once.
+if "STEREODIFF_TEST_XLA_CACHE" not in os.environ:
+    _CACHE = tempfile.mkdtemp(prefix="stereodiff_xla_cache_")
+    os.environ["STEREODIFF_TEST_XLA_CACHE"] = _CACHE
+    atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
+CACHE_DIR = os.environ["STEREODIFF_TEST_XLA_CACHE"]
+os.environ.update(JAX_COMPILATION_CACHE_DIR=CACHE_DIR, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+                  JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0", JAX_DISABLE_MOST_OPTIMIZATIONS="1")
+jax.config.update("jax_compilation_cache_dir", CACHE_DIR)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
@@ -50,3 +56,76 @@ def random_smoke_batch():
                 "disp": rng.uniform(1, 40, (batch, height, width)).astype(_np.float32),
                 "valid": _np.ones((batch, height, width), bool)}
     return make
+
+
+# What the tests of the training machinery (what trains, what is held, what loads) use: the
+# smoke config with one cost-volume scale and no guided-upsampling cue, whose training step
+# compiles in about half the smoke config's time. The tests of the model itself keep all of it.
+LEAN = {"scales": 1, "cond_dini_guided": False}
+
+
+@pytest.fixture
+def lean_smoke():
+    """A function () -> the smoke config with LEAN's model fields."""
+    from stereodiff_jax.config_utils import load_config
+
+    def make():
+        c = load_config(os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(
+            __file__))), "configs", "smoke.py"))
+        for k, v in LEAN.items():
+            c.model[k] = v
+        return c
+    return make
+
+
+# `make test-fast` (-m "not slow"): the files that train, evaluate or export a network are
+# marked slow; what is left checks the math, I/O, data and the single modules.
+SLOW_FILES = {
+    "test_ablation_switches.py", "test_ablations.py", "test_evaluate.py", "test_export.py",
+    "test_memory_and_gpu_check.py", "test_mixed_precision.py", "test_model.py",
+    "test_onednn.py", "test_stages.py", "test_train_loop.py", "test_train_step_options.py",
+}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.path.name in SLOW_FILES:
+            item.add_marker(pytest.mark.slow)
+
+
+# STEREODIFF_TEST_PROFILE=FILE: one JSON line per test with the seconds this process spent
+# in XLA compilation and in tracing (JAX's own timing log records), to see where the
+# suite's time goes (`pytest --durations` gives the wall time of each test).
+if os.environ.get("STEREODIFF_TEST_PROFILE"):
+    import json as _json
+    import logging as _logging
+    import re as _re
+
+    _spent = {"compile_s": 0.0, "compiles": 0, "trace_s": 0.0}
+
+    class _TimingLog(_logging.Handler):
+        def emit(self, record):
+            msg = record.getMessage()
+            m = _re.search(r"Finished XLA compilation of .* in ([\d.e-]+) ?s", msg)
+            if m:
+                _spent["compile_s"] += float(m.group(1))
+                _spent["compiles"] += 1
+            m = _re.search(r"Finished tracing \+ transforming .* in ([\d.e-]+) ?s", msg)
+            if m:
+                _spent["trace_s"] += float(m.group(1))
+
+    for _name in ("jax._src.dispatch", "jax._src.interpreters.pxla", "jax._src.pjit"):
+        _logger = _logging.getLogger(_name)
+        _logger.setLevel(_logging.DEBUG)
+        _logger.addHandler(_TimingLog())
+        _logger.propagate = False
+
+    @pytest.fixture(autouse=True)
+    def _profile_test(request):
+        before = dict(_spent)
+        yield
+        row = {"test": request.node.nodeid, **{k: _spent[k] - before[k] for k in _spent}}
+        path = os.environ["STEREODIFF_TEST_PROFILE"] + "." + os.environ.get(
+            "PYTEST_XDIST_WORKER", "main")
+        with open(path, "a") as f:
+            f.write(_json.dumps(row) + "\n")

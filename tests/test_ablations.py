@@ -84,7 +84,8 @@ def test_runner_tiny_budget_writes_tables_and_skips_finished_rows(tmp_path, caps
     argv = ["--table", "refinement", "--recipe", os.path.join(REPO, "configs", "smoke.py"),
             "--out", str(out), "--seeds", "0", "--train_steps", "2",
             "--only", "none,cnn",
-            "--datasets", "synthetic", "--eval_pairs", "1", "--set", "train.batch_size=2"]
+            "--datasets", "synthetic", "--eval_pairs", "1", "--set", "train.batch_size=2",
+            "--set", "model.scales=1", "--set", "model.cond_dini_guided=False"]  # half the compile
     tables = ablations.main(argv)
     t = tables["refinement"]
     assert t["partial"] and [r["name"] for r in t["rows"]] == [

@@ -26,17 +26,25 @@ def test_largest_op_bytes_counts_inputs_and_outputs_of_the_biggest_equation():
     assert memory.largest_op_bytes(jaxpr2.jaxpr) >= (8 * 32 + 32 * 64 + 8 * 64) * 4
 
 
+def _lean():
+    from conftest import LEAN
+
+    c = load_config("configs/smoke.py")
+    for k, v in LEAN.items():  # the estimate's parts do not depend on the pyramid
+        c.model[k] = v
+    return c
+
+
 @pytest.fixture(scope="module")
 def table():
-    c = load_config("configs/smoke.py")
-    return {r["setting"]: r for r in memory.settings_table(c, 1, 64, 128, flops=False)}
+    return {r["setting"]: r for r in memory.settings_table(_lean(), 1, 64, 128, flops=False)}
 
 
 def test_estimate_state_is_parameters_gradients_adam_and_ema(table):
     from stereodiff_jax import train_step as step_lib
     from stereodiff_jax.models.stereodiffuer import count_params
 
-    c = load_config("configs/smoke.py")
+    c = _lean()
     st = jax.eval_shape(lambda k: step_lib.create_train_state(c, k), jax.random.PRNGKey(0))
     n = count_params(st.params)
     # params + grads + Adam mu, nu + EMA, float32; the batch: 2 uint8 images, disp, valid
@@ -65,11 +73,19 @@ def test_gpu_check_tiny_writes_every_section(tmp_path):
     finally:
         sys.path.pop(0)
     out = tmp_path / "check.json"
-    gpu_check.main(["--tiny", "--out", str(out), "--steps", "4", "--repeats", "1"])
+    # float32 only: the bfloat16 rows run the same code with another compute dtype, whose
+    # training and predict tests/test_mixed_precision.py checks
+    gpu_check.main(["--tiny", "--out", str(out), "--steps", "4", "--repeats", "1",
+                    "--dtypes", "float32", "--set", "model.scales=1",
+                    "--set", "model.cond_dini_guided=False"])  # conftest.LEAN: half the compile
     rep = json.loads(out.read_text())
     assert set(rep) == {"device", "predict", "train_step"}
     assert rep["device"]["backend"] == jax.default_backend()
-    for dtype in ("float32", "bfloat16"):
+    assert set(rep["predict"]["by_dtype"]) == {"float32"}
+    assert set(rep["train_step"]["settings"]) == {"float32"}
+    with pytest.raises(SystemExit):
+        gpu_check.main(["--tiny", "--out", str(out), "--dtypes", "float16"])
+    for dtype in ("float32",):
         rows = rep["predict"]["by_dtype"][dtype]
         assert set(rows) == {"4"} and rows["4"]["indices"] == [0, 88, 355, 800]
         assert all(r["seconds"] > 0 and r["tflops"] > 0 for r in rows.values())

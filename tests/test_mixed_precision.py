@@ -14,15 +14,20 @@ from stereodiff_jax.data.synthetic import SyntheticStereo
 STEPS = 20
 # Measured on this CPU (20 smoke steps, the same batches and keys, bfloat16 + remat against
 # float32): the relative difference of a step's loss grew from 0.09 % at step 1 to at most
-# 5.0 % (step 12), mean 1.2 %; the bounds leave room for other backends' rounding.
+# 5.0 % (step 12), mean 1.2 %; the bounds leave room for other backends' rounding. The test
+# trains the lean smoke config (conftest.LEAN: one scale, no guided cue; half the compile).
 LOSS_MAX_REL = 0.10
 LOSS_MEAN_REL = 0.03
 
 
-def _config(dtype):
-    """The smoke config; "bfloat16" is gpu_check's 24 GB setting (bfloat16 + remat; remat
-    changes memory, not the arithmetic), so the session's compilation cache serves both."""
+def _config(dtype, lean=False):
+    """The smoke config (`lean`: with conftest.LEAN's fields); "bfloat16" is gpu_check's
+    24 GB setting (bfloat16 + remat; remat changes memory, not the arithmetic)."""
+    from conftest import LEAN
+
     c = load_config("configs/smoke.py")
+    for k, v in (LEAN.items() if lean else ()):
+        c.model[k] = v
     c.model.compute_dtype = dtype
     c.model.remat = dtype == "bfloat16"
     c.train.num_steps = STEPS
@@ -45,7 +50,7 @@ def curves():
     batches = _batches(STEPS)
     result = {}
     for dtype in ("float32", "bfloat16"):
-        c = _config(dtype)
+        c = _config(dtype, lean=True)
         settings = step_lib.StepSettings.from_config(c)
         state = step_lib.create_train_state(c, jax.random.PRNGKey(0))
         step = step_lib.jit_train_step(settings)

@@ -154,7 +154,7 @@ def test_k_samples_one_program_one_stereo_pass(config, fit, monkeypatch):
     assert sd.max() > 1e-3  # the fitted U-Net listens to its start noise
     key = jax.random.PRNGKey(int(config.diffusion.eval_seed))
     same = inference.predict(variables, l, r, config=config, num_steps=2,
-                             keys=jnp.stack([key] * 3))
+                             keys=jnp.stack([key] * 4))  # K = 4's program again
     np.testing.assert_allclose(same.samples_std, 0.0, atol=1e-5)
     np.testing.assert_allclose(same.refined, one.refined, atol=1e-5)
     np.testing.assert_array_equal(k4.initial, one.initial)
@@ -230,6 +230,8 @@ def test_condition_grad_scale_scales_the_condition_gradient_into_the_stereo_part
     """model.condition_grad_scale: the condition's values do not depend on it; the gradient
     of a function of the condition reaches the feature extractor and the regularisers
     multiplied by it (0: exactly zero), while SAP and the cross-attention get theirs whole."""
+    config = config.copy_and_resolve_references()
+    config.model.scales = 1  # one regulariser to pass the gradient through is enough
     variables = inference.init_variables(config, jax.random.PRNGKey(6))
     x = jax.random.uniform(jax.random.PRNGKey(7), (1, H, W, 3), minval=-1, maxval=1)
     conds, grads = {}, {}
@@ -248,8 +250,8 @@ def test_condition_grad_scale_scales_the_condition_gradient_into_the_stereo_part
     # contracts to FMAs) the guided upsampling's sums differently in each
     np.testing.assert_allclose(conds[0.25], conds[1.0], rtol=0, atol=1e-4)
     np.testing.assert_allclose(conds[0.0], conds[1.0], rtol=0, atol=1e-4)
-    stereo = [k for k in grads[1.0] if k.startswith(("features", "gammas"))]
-    assert stereo, sorted(grads[1.0])
+    stereo = [k for k in grads[1.0] if k.startswith(("features", "gamma"))]
+    assert {"features", "gamma0"} <= set(stereo), sorted(grads[1.0])
     for k in stereo + ["sap", "cross_attention"]:
         full, quarter, zero = (jax.tree_util.tree_leaves(grads[s][k]) for s in (1.0, 0.25, 0.0))
         scale = 1.0 if k in ("sap", "cross_attention") else 0.25

@@ -168,16 +168,18 @@ def test_cross_attention_matches_numpy_equations():
 
 def test_module_shapes_non_square_both_views():
     # Both views of a batch of 2 go through the extractor together: 4 images, 64 x 128.
+    # (shapes only: traced with jax.eval_shape, nothing is computed)
+    key = jax.random.PRNGKey(0)
     x = jnp.zeros((4, 64, 128, 3))
     fe = FeatureExtractor(8, (8, 16, 16, 16), (1, 1, 1, 1), 4, 16)
-    (g, c, l4), _ = fe.init_with_output(jax.random.PRNGKey(0), x, False)
+    (g, c, l4), _ = jax.eval_shape(lambda k: fe.init_with_output(k, x, False), key)
     assert g.shape == (4, 16, 32, 48) and c.shape == (4, 16, 32, 4) and l4.shape == (4, 16, 32, 16)
     vol = jnp.zeros((2, 16, 16, 32, 20))
-    (feat, cost), _ = Gamma(8).init_with_output(jax.random.PRNGKey(0), vol, False)
+    (feat, cost), _ = jax.eval_shape(lambda k: Gamma(8).init_with_output(k, vol, False), key)
     assert feat.shape == (2, 16, 16, 32, 8) and cost.shape == (2, 16, 16, 32)
     unet = ConditionalUNet(8, (1, 2), 1, 4, 8, 32)
-    out, _ = unet.init_with_output(jax.random.PRNGKey(0), jnp.zeros((3, 64, 128)),
-                                   jnp.zeros((3,), jnp.int32), jnp.zeros((3, 64, 128, 9)))
+    out, _ = jax.eval_shape(lambda k: unet.init_with_output(
+        k, jnp.zeros((3, 64, 128)), jnp.zeros((3,), jnp.int32), jnp.zeros((3, 64, 128, 9))), key)
     assert out.shape == (3, 64, 128)
     with pytest.raises(ValueError, match="divisible by 2"):
         unet.init(jax.random.PRNGKey(0), jnp.zeros((1, 63, 128)), jnp.zeros((1,), jnp.int32),

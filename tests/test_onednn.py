@@ -142,11 +142,14 @@ def test_feature_extractor_and_unet_on_onednn_match_xla():
     img = jnp.asarray(RNG.uniform(-1, 1, (1, 32, 64, 3)).astype(np.float32))
     fe = dict(stem_channels=4, channels=(4, 8, 8, 8), blocks=(1, 1, 1, 1), concat_channels=2,
               concat_hidden=8, norm="group")
-    v = FeatureExtractor(**fe).init(jax.random.PRNGKey(0), img, False)
-    v2 = FeatureExtractor(**fe, conv2d_impl="onednn").init(jax.random.PRNGKey(0), img, False)
+    # every call compiled: op by op, each operation would compile a program of its own
+    v = jax.jit(lambda k: FeatureExtractor(**fe).init(k, img, False))(jax.random.PRNGKey(0))
+    v2 = jax.eval_shape(lambda k: FeatureExtractor(**fe, conv2d_impl="onednn").init(
+        k, img, False), jax.random.PRNGKey(0))
     assert jax.tree_util.tree_structure(v) == jax.tree_util.tree_structure(v2)
-    for a, b in zip(FeatureExtractor(**fe).apply(v, img, False),
-                    FeatureExtractor(**fe, conv2d_impl="onednn").apply(v, img, False)):
+    for a, b in zip(jax.jit(lambda v: FeatureExtractor(**fe).apply(v, img, False))(v),
+                    jax.jit(lambda v: FeatureExtractor(**fe, conv2d_impl="onednn").apply(
+                        v, img, False))(v)):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
 
     un = dict(base_channels=4, channel_mults=(1, 2), res_blocks=1, groups=2, time_dim=4,
@@ -154,15 +157,16 @@ def test_feature_extractor_and_unet_on_onednn_match_xla():
     y = jnp.asarray(RNG.uniform(-1, 1, (1, 16, 32)).astype(np.float32))
     cond = jnp.asarray(RNG.normal(size=(1, 16, 32, 3)).astype(np.float32))
     j = jnp.array([88])
-    vu = ConditionalUNet(**un).init(jax.random.PRNGKey(1), y, j, cond)
+    vu = jax.jit(lambda k: ConditionalUNet(**un).init(k, y, j, cond))(jax.random.PRNGKey(1))
     # A non-zero output layer, so the gradients reach every convolution.
     vu = jax.tree_util.tree_map(lambda p: p + 0.05, vu)
 
     def loss(p, impl):
         return jnp.sum(ConditionalUNet(**un, conv2d_impl=impl).apply(p, y, j, cond) ** 2)
 
-    np.testing.assert_allclose(loss(vu, "onednn"), loss(vu, "xla"), rtol=1e-5)
-    g, g_ref = jax.grad(loss)(vu, "onednn"), jax.grad(loss)(vu, "xla")
+    grad = jax.jit(jax.value_and_grad(loss), static_argnums=1)
+    (l, g), (l_ref, g_ref) = grad(vu, "onednn"), grad(vu, "xla")
+    np.testing.assert_allclose(l, l_ref, rtol=1e-5)
     for a, b in zip(jax.tree_util.tree_leaves(g), jax.tree_util.tree_leaves(g_ref)):
         np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-4)
     with pytest.raises(ValueError, match="conv2d_impl"):

@@ -46,8 +46,8 @@ def test_stage_configs_split_the_run_and_refuse_what_cannot_be_split(tmp_path):
         stage_configs(c, str(tmp_path))
 
 
-def test_two_stages_train_a_fresh_unet_on_the_stage1_stereo_part(tmp_path):
-    c = _smoke()
+def test_two_stages_train_a_fresh_unet_on_the_stage1_stereo_part(tmp_path, lean_smoke):
+    c = lean_smoke()  # what is held and what trains does not depend on the pyramid
     c.train.num_steps = 3  # (the smoke config warms up over 2 steps)
     c.train.batch_size = 2  # conftest gives two CPU devices
     c.train.refine_stage_steps = 2  # stage 2's warm-up shrinks to fit its 2 steps
@@ -59,7 +59,7 @@ def test_two_stages_train_a_fresh_unet_on_the_stage1_stereo_part(tmp_path):
     for name in final["params"]:
         pairs = list(zip(jax.tree_util.tree_leaves(final["params"][name]),
                          jax.tree_util.tree_leaves(first["params"][name])))
-        if name in ("features", "gamma0", "gamma1", "gamma2"):
+        if name in ("features", "gamma0"):
             # the stereo part is stage 1's (the EMA d e + (1 - d) p with e = p: up to rounding)
             for x, y in pairs:
                 np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6, atol=1e-7,

@@ -31,32 +31,38 @@ pytestmark = [pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExcepti
                                          "was never awaited:RuntimeWarning")]
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+# The loop's mechanics do not depend on the network: the smoke config with one cost-volume
+# scale and no guided-upsampling cue (half its training step's compile time), 6 steps of
+# batch 2, a checkpoint every 2.
 COMMON = ["--config.train.num_steps=6", "--config.train.checkpoint_every_steps=2",
           "--config.train.log_every_steps=2", "--config.data.val_size=0",
-          "--config.train.batch_size=2"]
+          "--config.train.batch_size=2", "--config.model.scales=1",
+          "--config.model.cond_dini_guided=False"]
 TRAIN_TOOL = os.path.join(os.path.dirname(sys.executable), "stereodiff-train")
 EVALUATE_TOOL = os.path.join(os.path.dirname(sys.executable), "stereodiff-evaluate")
 
 
-@pytest.fixture(scope="module")
-def compile_cache(tmp_path_factory):
-    """One XLA compilation cache for this module's subprocesses: a program compiled by one
-    training process is loaded, not recompiled, by the next one with the same shapes."""
-    return str(tmp_path_factory.mktemp("xla_cache"))
+def _config():
+    """The smoke config with COMMON applied, as the subprocesses below see it."""
+    from stereodiff_jax.config_utils import apply_overrides, parse_overrides
+
+    config = load_config(os.path.join(REPO, "configs", "smoke.py"))
+    apply_overrides(config, parse_overrides([a.removeprefix("--config.") for a in COMMON]))
+    return config
 
 
-def _env(cache, **extra):
-    env = dict(os.environ, JAX_DISABLE_MOST_OPTIMIZATIONS="1", TF_CPP_MIN_LOG_LEVEL="3",
-               JAX_COMPILATION_CACHE_DIR=cache, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
-               JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
+def _env(**extra):
+    """The subprocesses' environment: the test session's compilation cache and XLA options
+    (conftest.py), so a program this process or an earlier subprocess compiled is loaded."""
+    env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3")
     env.pop("STEREODIFF_CRASH_AFTER_STEP", None)
     env.update(extra)
     return env
 
 
-def _train_cli(workdir, cache, *extra, devices=2, crash_after=None, cwd=REPO):
+def _train_cli(workdir, *extra, devices=2, crash_after=None, cwd=REPO):
     """train.py in one process with `devices` simulated CPU devices."""
-    env = _env(cache, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
+    env = _env(JAX_NUM_CPU_DEVICES=str(devices))
     if crash_after is not None:
         env["STEREODIFF_CRASH_AFTER_STEP"] = str(crash_after)
     return subprocess.run(
@@ -71,11 +77,11 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _train_two_processes(workdir, cache, cwd, crash_after=None, timeout=420):
+def _train_two_processes(workdir, cwd, crash_after=None, timeout=420):
     """`stereodiff-train --distributed` as two processes of one CPU device each, on
     loopback; both are killed if either fails or the time runs out."""
     port = _free_port()
-    env = _env(cache, XLA_FLAGS="--xla_force_host_platform_device_count=1")
+    env = _env(JAX_NUM_CPU_DEVICES="1")
     if crash_after is not None:
         env["STEREODIFF_CRASH_AFTER_STEP"] = str(crash_after)
     procs = [subprocess.Popen(
@@ -94,46 +100,43 @@ def _train_two_processes(workdir, cache, cwd, crash_after=None, timeout=420):
 
 
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory, compile_cache):
-    """One uninterrupted single-process run on 2 simulated devices, and the same run as two
-    processes (one device each) killed after step 4's checkpoint and resumed on two."""
-    base = tmp_path_factory.mktemp("runs")
-    full = _train_cli(base / "full", compile_cache)
-    assert full.returncode == 0, full.stderr[-3000:]
+def full(tmp_path_factory):
+    """One uninterrupted run in this process on its 2 simulated devices (conftest.py): the
+    trained model and checkpoints (steps 2, 4, 6) the tests below read."""
+    base = tmp_path_factory.mktemp("full")
+    train(_config(), str(base), progress=False)
+    return base
+
+
+@pytest.fixture(scope="module")
+def killed(tmp_path_factory):
+    """The same run as two processes (one device each), killed after step 4's checkpoint
+    save started, with the leftover of an interrupted save added."""
+    base = tmp_path_factory.mktemp("multi")
     elsewhere = tmp_path_factory.mktemp("elsewhere")  # the tool finds its configs anywhere
-    codes, outs = _train_two_processes(base / "multi", compile_cache, elsewhere, crash_after=4)
-    assert codes[0] == 17, outs[0][-3000:]  # process 0 died abruptly after step 4
-    assert codes[1] != 0, outs[1][-3000:]
-    ckdir = base / "multi" / "checkpoints"
+    codes, outs = _train_two_processes(base, elsewhere, crash_after=4)
+    ckdir = base / "checkpoints"
     steps_at_kill = sorted(int(n) for n in os.listdir(ckdir) if n.isdigit())
     # a leftover of an interrupted save, to be removed when the run starts again
     (ckdir / "9.orbax-checkpoint-tmp").mkdir(exist_ok=True)
     (ckdir / "9.orbax-checkpoint-tmp" / "partial").write_text("x")
-    codes, outs = _train_two_processes(base / "multi", compile_cache, elsewhere)
+    return base, elsewhere, codes, outs, steps_at_kill
+
+
+@pytest.fixture(scope="module")
+def multi(killed):
+    """The killed run resumed on two processes."""
+    base, elsewhere, _, _, steps_at_kill = killed
+    codes, outs = _train_two_processes(base, elsewhere)
     assert codes == [0, 0], outs[0][-3000:] + outs[1][-3000:]
     return base, steps_at_kill, outs[0]
 
 
-def test_two_processes_killed_and_resumed_equal_one_process(runs):
-    """Two processes, killed after a checkpoint and resumed on two, end with the parameters
-    of an uninterrupted single-process run on two devices: same global batches, same steps."""
-    base, steps_at_kill, log = runs
+def test_a_killed_two_process_run_stops_both_and_keeps_a_checkpoint(killed):
+    _, _, codes, outs, steps_at_kill = killed
+    assert codes[0] == 17, outs[0][-3000:]  # process 0 died abruptly after step 4
+    assert codes[1] != 0, outs[1][-3000:]  # and its peer did not go on alone
     assert steps_at_kill and max(steps_at_kill) < 6  # the kill really was in the middle
-    assert "resuming from" in log
-    assert not (base / "multi" / "checkpoints" / "9.orbax-checkpoint-tmp").exists()
-    va, ca = restore_variables(str(base / "full"))
-    vb, cb = restore_variables(str(base / "multi"))
-    assert ca.to_dict() == cb.to_dict()
-    la, lb = jax.tree_util.tree_leaves(va), jax.tree_util.tree_leaves(vb)
-    assert len(la) == len(lb)
-    for a, b in zip(la, lb):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-7)
-    for run in ("full", "multi"):  # steps re-run after the resume are logged once
-        lines = (base / run / "metrics.jsonl").read_text().splitlines()
-        assert [json.loads(x)["step"] for x in lines] == [2, 4, 6], run
-        assert '"pairs_per_s"' in lines[0] and '"finite": 1.0' in lines[0]
-    with open(base / "multi" / "config.json") as f:
-        assert json.load(f)["name"] == "smoke"
 
 
 def test_shared_workdir_is_checked(tmp_path, monkeypatch):
@@ -150,16 +153,35 @@ def test_shared_workdir_is_checked(tmp_path, monkeypatch):
         train_loop._write_config(str(tmp_path), config, is_main=False)
 
 
-def test_checkpoint_from_another_config_is_refused(runs):
-    base, _, _ = runs
-    config = load_config(os.path.join(REPO, "configs", "smoke.py"))
+def test_checkpoint_from_another_config_is_refused(full):
+    config = _config()
     config.model.gamma_channels = 4
     config.train.num_steps = 8
-    config.train.batch_size = 2  # two simulated devices in this process
-    before = (base / "full" / "config.json").read_text()
+    before = (full / "config.json").read_text()
     with pytest.raises(ConfigMismatchError, match=r"model\.gamma_channels: checkpoint 8 != config 4"):
-        train(config, str(base / "full"), progress=False)
-    assert (base / "full" / "config.json").read_text() == before  # not overwritten first
+        train(config, str(full), progress=False)
+    assert (full / "config.json").read_text() == before  # not overwritten first
+
+
+def test_two_processes_killed_and_resumed_equal_one_process(full, multi):
+    """Two processes, killed after a checkpoint and resumed on two, end with the parameters
+    of an uninterrupted single-process run on two devices: same global batches, same steps."""
+    base, steps_at_kill, log = multi
+    assert "resuming from" in log
+    assert not (base / "checkpoints" / "9.orbax-checkpoint-tmp").exists()
+    va, ca = restore_variables(str(full))
+    vb, cb = restore_variables(str(base))
+    assert ca.to_dict() == cb.to_dict()
+    la, lb = jax.tree_util.tree_leaves(va), jax.tree_util.tree_leaves(vb)
+    assert len(la) == len(lb)
+    for a, b in zip(la, lb):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-7)
+    for run in (full, base):  # steps re-run after the resume are logged once
+        lines = (run / "metrics.jsonl").read_text().splitlines()
+        assert [json.loads(x)["step"] for x in lines] == [2, 4, 6], run
+        assert '"pairs_per_s"' in lines[0] and '"finite": 1.0' in lines[0]
+    with open(base / "config.json") as f:
+        assert json.load(f)["name"] == "smoke"
 
 
 def _make_read_only(folder):
@@ -188,15 +210,13 @@ def _undo_read_only(folder):
     os.chmod(folder, 0o755)
 
 
-def test_failing_save_stops_with_a_clear_error_and_keeps_the_last_checkpoint(runs, tmp_path,
-                                                                             compile_cache):
-    base, _, _ = runs
+def test_failing_save_stops_with_a_clear_error_and_keeps_the_last_checkpoint(full, tmp_path):
     work = tmp_path / "run"
-    shutil.copytree(base / "full", work)
+    shutil.copytree(full, work)
     shutil.rmtree(work / "checkpoints" / "6")  # resumes at 4; the save at 6 must fail
     _make_read_only(work / "checkpoints")
     try:
-        r = _train_cli(work, compile_cache)
+        r = _train_cli(work)
     finally:
         _undo_read_only(work / "checkpoints")
     assert r.returncode != 0
@@ -205,15 +225,14 @@ def test_failing_save_stops_with_a_clear_error_and_keeps_the_last_checkpoint(run
     assert "last complete checkpoint is step 4" in tail, tail
     assert sorted(Checkpointer(str(work / "checkpoints"), read_only=True).all_steps()) == [2, 4]
     v4, _ = restore_variables(str(work))
-    vf, _ = restore_variables(str(base / "full" / "checkpoints" / "4"))  # a step's folder
+    vf, _ = restore_variables(str(full / "checkpoints" / "4"))  # a step's folder
     for a, b in zip(jax.tree_util.tree_leaves(v4), jax.tree_util.tree_leaves(vf)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
-def test_corrupt_and_empty_checkpoints_name_the_folder_and_step(runs, tmp_path):
-    base, _, _ = runs
+def test_corrupt_and_empty_checkpoints_name_the_folder_and_step(full, tmp_path):
     work = tmp_path / "run"
-    shutil.copytree(base / "full", work)
+    shutil.copytree(full, work)
     state_dir = work / "checkpoints" / "6" / "state"
     files = sorted((p for p in state_dir.rglob("*") if p.is_file()), key=lambda p: p.stat().st_size)
     biggest = files[-1]
@@ -222,49 +241,47 @@ def test_corrupt_and_empty_checkpoints_name_the_folder_and_step(runs, tmp_path):
                                                   r" cannot be read.*previous step is 4"):
         restore_variables(str(work))
     v, _ = restore_variables(str(work), fallback=True)
-    v4, _ = restore_variables(str(base / "full"), step=4)
+    v4, _ = restore_variables(str(full), step=4)
     for a, b in zip(jax.tree_util.tree_leaves(v), jax.tree_util.tree_leaves(v4)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     (tmp_path / "empty").mkdir()
     with pytest.raises(FileNotFoundError, match=r"no checkpoint in .*empty"):
         restore_variables(str(tmp_path / "empty"))
     with pytest.raises(FileNotFoundError, match=r"no step 5 .* holds steps \[2, 4, 6\]"):
-        restore_variables(str(base / "full"), step=5)
+        restore_variables(str(full), step=5)
 
 
-def test_evaluate_tool_on_a_trained_step_folder(runs, tmp_path):
+def test_evaluate_tool_on_a_trained_step_folder(full, tmp_path):
     """`stereodiff-evaluate --checkpoint <workdir>/checkpoints/6` on one's own pair, from a
     folder that is not the repository."""
-    base, _, _ = runs
     rng = np.random.default_rng(3)
     img = rng.integers(0, 256, (70, 130, 3), np.uint8)
     from stereodiff_jax.data import io
 
     io.write_image(tmp_path / "l.png", img)
     io.write_image(tmp_path / "r.png", np.roll(img, -4, axis=1))
-    r = subprocess.run([EVALUATE_TOOL, "--checkpoint", str(base / "full" / "checkpoints" / "6"),
+    r = subprocess.run([EVALUATE_TOOL, "--checkpoint", str(full / "checkpoints" / "6"),
                         "--left", "l.png", "--right", "r.png", "--steps", "2", "--out", "out"],
-                       cwd=tmp_path, env=_env(str(tmp_path / "cache")), capture_output=True,
+                       cwd=tmp_path, env=_env(), capture_output=True,
                        text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]
     d = io.read_pfm(tmp_path / "out" / "disparity.pfm")
     assert d.shape == (70, 130) and np.isfinite(d).all()
 
 
-def test_non_finite_state_stops_without_saving(runs, tmp_path, compile_cache):
+def test_non_finite_state_stops_without_saving(full, tmp_path):
     """A NaN that appears at step 1 is caught at the first log / checkpoint step (2) by the
     flag the step carries on the device, and nothing is saved. (The NaN comes from the
     initial weights, so the compiled program is the cached one of the runs above.)"""
     from stereodiff_jax import weights
 
-    base, _, _ = runs
     init = tmp_path / "nan_init"
-    weights.main(["--checkpoint", str(base / "full"), "--out", str(init)])
+    weights.main(["--checkpoint", str(full), "--out", str(init)])
     arrays = dict(np.load(init / "variables.npz"))
     name = next(k for k in sorted(arrays) if k.startswith("params/") and arrays[k].ndim == 4)
     arrays[name] = np.full_like(arrays[name], np.nan)
     np.savez(init / "variables.npz", **arrays)
-    r = _train_cli(tmp_path / "run", compile_cache, f"--config.train.init_from={init}")
+    r = _train_cli(tmp_path / "run", f"--config.train.init_from={init}")
     assert r.returncode != 0
     assert "TrainingDiverged: non-finite loss, gradients or parameters at step 1" in r.stderr, \
         r.stderr[-2000:]
@@ -274,8 +291,7 @@ def test_non_finite_state_stops_without_saving(runs, tmp_path, compile_cache):
 
 def test_one_and_two_devices_give_the_same_loss_and_gradients():
     assert len(jax.devices()) == 2  # conftest sets two simulated CPU devices
-    config = load_config(os.path.join(REPO, "configs", "smoke.py"))
-    config.train.batch_size = 2
+    config = _config()
     settings = step_lib.StepSettings.from_config(config)
     state = step_lib.create_train_state(config, jax.random.PRNGKey(0))
     rng = np.random.default_rng(0)
@@ -303,16 +319,15 @@ def test_one_and_two_devices_give_the_same_loss_and_gradients():
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
 
 
-def test_shipped_weights_round_trip_and_diagnose(runs, tmp_path):
+def test_shipped_weights_round_trip_and_diagnose(full, tmp_path):
     """Inference weights exported from a checkpoint load with restore_variables (same
     arrays), run evaluate.py --diagnose, and a mismatched file is refused by name."""
     from stereodiff_jax import weights
     from stereodiff_jax.cli import evaluate
 
-    base, _, _ = runs
     out = tmp_path / "w"
-    weights.main(["--checkpoint", str(base / "full"), "--out", str(out), "--info", "data=smoke"])
-    v_ck, c_ck = restore_variables(str(base / "full"))
+    weights.main(["--checkpoint", str(full), "--out", str(out), "--info", "data=smoke"])
+    v_ck, c_ck = restore_variables(str(full))
     v_w, c_w = restore_variables(str(out))
     assert c_w.to_dict() == c_ck.to_dict()
     for a, b in zip(jax.tree_util.tree_leaves(v_ck), jax.tree_util.tree_leaves(v_w)):
@@ -341,9 +356,9 @@ def test_shipped_weights_round_trip_and_diagnose(runs, tmp_path):
         restore_variables(str(out))
 
 
-def test_learning_curve_script_writes_and_resumes(tmp_path, compile_cache):
+def test_learning_curve_script_writes_and_resumes(tmp_path):
     # the training settings of the runs above, so their compiled step is reused
-    env = _env(compile_cache, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    env = _env(JAX_NUM_CPU_DEVICES="2")
     cmd = [sys.executable, os.path.join(REPO, "benchmarks", "learning_curve.py"),
            "--config", f"{REPO}/configs/smoke.py", "--minutes", "5", "--eval_every_minutes", "5",
            "--workdir", str(tmp_path / "run"), "--out", str(tmp_path / "curve"),

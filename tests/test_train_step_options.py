@@ -31,7 +31,7 @@ def _model_and_condition():
     out["kernel"] = 0.3 * jax.random.normal(jax.random.PRNGKey(1), out["kernel"].shape)
     model = StereoDiffuer(cfg)
     x = jax.random.uniform(jax.random.PRNGKey(2), (1, 64, 128, 3), minval=-1, maxval=1)
-    cond = model.apply(v, x, jnp.roll(x, -3, axis=2)).condition[-1]
+    cond = jax.jit(lambda v: model.apply(v, x, jnp.roll(x, -3, axis=2)).condition[-1])(v)
     return c, cfg, model, v, cond
 
 
@@ -85,14 +85,15 @@ def test_residual_target_round_trip_and_clip():
 
 @pytest.mark.parametrize("refinement,attention", [("diffusion", "sap"), ("cnn", "se")])
 def test_trainable_refinement_holds_the_stereo_part_exactly(refinement, attention,
-                                                             random_smoke_batch):
+                                                             random_smoke_batch, lean_smoke):
     # ("cnn", "se"): the refiner and an attention module in SAP's place train too (they were
     # held fixed by omission from REFINEMENT_MODULES before)
-    c = load_config("configs/smoke.py")
+    c = lean_smoke()
     c.model.refinement = refinement
     c.model.attention = attention
     c.train.trainable = "refinement"
     c.train.warmup_steps = 0
+    c.train.ema_decay = 0.99  # the next test's settings: one compiled step for both
     settings = step_lib.StepSettings.from_config(c)
     state = step_lib.create_train_state(c, jax.random.PRNGKey(0))
     batch = random_smoke_batch()
@@ -114,13 +115,14 @@ def test_trainable_refinement_holds_the_stereo_part_exactly(refinement, attentio
             assert m == 0.0, name
 
 
-def test_init_from_starts_the_ema_at_the_loaded_weights(random_smoke_batch):
+def test_init_from_starts_the_ema_at_the_loaded_weights(random_smoke_batch, lean_smoke):
     """train.init_from with an EMA: after a refinement-only step the EMA's stereo part is the
     loaded stereo part (up to rounding; an EMA left at the random initialisation mixed 10 % of it in
     after the first step)."""
-    c = load_config("configs/smoke.py")
+    c = lean_smoke()
     c.train.trainable = "refinement"
     c.train.ema_decay = 0.99
+    c.train.warmup_steps = 0
     settings = step_lib.StepSettings.from_config(c)
     state = step_lib.create_train_state(c, jax.random.PRNGKey(0))
     loaded = init_model_variables(model_config(c), jax.random.PRNGKey(5), 64, 128)
@@ -142,21 +144,21 @@ def test_init_from_starts_the_ema_at_the_loaded_weights(random_smoke_batch):
                                        err_msg=name)
 
 
-def test_init_fresh_keeps_a_new_refinement_and_loads_the_rest(random_smoke_batch):
+def test_init_fresh_keeps_a_new_refinement_and_loads_the_rest(random_smoke_batch, lean_smoke):
     """train.init_fresh = ("unet",): a U-Net with more condition channels (the extremes) starts
     fresh on a loaded stereo part; the config check lets only refinement fields differ."""
     from stereodiff_jax.checkpoint import (REFINEMENT_FIELDS, ConfigMismatchError,
                                            check_compatible)
 
-    old = load_config("configs/smoke.py")
-    new = load_config("configs/smoke.py")
+    old = lean_smoke()
+    new = lean_smoke()
     new.model.cond_dini_extremes = True
     new.train.ema_decay = 0.99
     new.train.warmup_steps = 0  # (a warm-up's first learning rate is 0)
     with pytest.raises(ConfigMismatchError, match="cond_dini_extremes"):
         check_compatible(old.to_dict(), new.to_dict(), "ckpt")
     check_compatible(old.to_dict(), new.to_dict(), "ckpt", REFINEMENT_FIELDS)
-    other = load_config("configs/smoke.py")
+    other = lean_smoke()
     other.model.gamma_channels = 2 * other.model.gamma_channels
     with pytest.raises(ConfigMismatchError, match="gamma_channels"):
         check_compatible(old.to_dict(), other.to_dict(), "ckpt", REFINEMENT_FIELDS)
@@ -209,18 +211,24 @@ def _numpy_windows(d, r):
     return np.stack([p[:, a:a + h, b:b + w] for a in range(2 * r + 1) for b in range(2 * r + 1)])
 
 
-def _smoke_condition(**model_fields):
+def _smoke_condition(shapes_only=False, **model_fields):
     """(model config, outputs) of the smoke config with `model_fields` set, on a random left
-    image and its copy shifted by 3 px. The guided-upsampling channel (on in the recipe) is
-    off unless asked for, so each test counts only the channels it names."""
+    image and its copy shifted by 3 px (as ShapeDtypeStructs with `shapes_only`). The
+    guided-upsampling channel (on in the recipe) is off unless asked for, so each test counts
+    only the channels it names."""
     c = load_config("configs/smoke.py")
     model_fields.setdefault("cond_dini_guided", False)
     for k, v in model_fields.items():
         setattr(c.model, k, v)
     cfg = model_config(c)
-    v = init_model_variables(cfg, jax.random.PRNGKey(0), 64, 128)
     left = jax.random.uniform(jax.random.PRNGKey(2), (1, 64, 128, 3), minval=-1, maxval=1)
-    return cfg, left, StereoDiffuer(cfg).apply(v, left, jnp.roll(left, -3, axis=2))
+    forward = lambda v: StereoDiffuer(cfg).apply(v, left, jnp.roll(left, -3, axis=2))  # noqa: E731
+    if shapes_only:
+        return cfg, left, jax.eval_shape(
+            lambda k: forward(init_model_variables(cfg, k, 64, 128)), jax.random.PRNGKey(0))
+    v = init_model_variables(cfg, jax.random.PRNGKey(0), 64, 128)
+    # compiled: op by op, the forward pass compiles a small program per operation
+    return cfg, left, jax.jit(forward)(v)
 
 
 def test_local_detail_matches_numpy_and_the_condition_carries_it_in_pixels():
@@ -285,7 +293,7 @@ def test_the_condition_carries_the_guided_upsampling_minus_the_initial_map():
     # guided_upsample checks the values): same mean within a pixel, and not the same map
     assert float(jnp.abs(out.guided.mean() - out.disp_init.mean())) < 1.0
     assert float(jnp.abs(out.guided - out.disp_init).max()) > 1e-3
-    _, _, plain = _smoke_condition()
+    _, _, plain = _smoke_condition(shapes_only=True)
     assert plain.guided is None and plain.condition.shape[-1] == cc + 1
 
 
@@ -299,10 +307,10 @@ def test_residual_base_guided_starts_the_refinement_at_the_guided_map():
     v = init_model_variables(cfg, jax.random.PRNGKey(0), 64, 128)
     left = jax.random.uniform(jax.random.PRNGKey(2), (1, 64, 128, 3), minval=-1, maxval=1)
     model = StereoDiffuer(cfg)
-    out = model.apply(v, left, jnp.roll(left, -3, axis=2))
+    out = jax.jit(lambda v: model.apply(v, left, jnp.roll(left, -3, axis=2)))(v)
     cond = out.condition[-1]
-    y0 = model.apply(v, jnp.zeros(cond.shape[:-1]), jnp.zeros((1,), jnp.int32), cond,
-                     method=StereoDiffuer.denoise)  # the U-Net's last conv is zero at init
+    y0 = jax.jit(lambda v: model.apply(v, jnp.zeros(cond.shape[:-1]), jnp.zeros((1,), jnp.int32),
+                                       cond, method=StereoDiffuer.denoise))(v)  # zero last conv
     np.testing.assert_allclose(y0, normalize_disparity(out.guided[-1], cfg.max_disp), atol=1e-5)
     c.model.cond_dini_guided = False
     with pytest.raises(ValueError, match="needs cond_dini_guided"):
@@ -323,11 +331,11 @@ def _refined_epe_of_what_is_noised(c, settings, batch, monkeypatch):
 
 @pytest.mark.parametrize("noised", ["target", "initial"])
 def test_train_noised_chooses_what_the_forward_process_noises(noised, random_smoke_batch,
-                                                              monkeypatch):
+                                                              monkeypatch, lean_smoke):
     # With the noise removed (q_sample returns its y0) and the U-Net replaced by the identity
     # (y0_hat = y), the refined map is whatever was noised: the ground truth ("target", the
     # paper; refined EPE 0) or the initial map ("initial"; refined EPE = the initial EPE).
-    c = load_config("configs/smoke.py")
+    c = lean_smoke()
     c.diffusion.train_noised = noised
     c.diffusion.train_refine_scales = (2,)
     settings = step_lib.StepSettings.from_config(c)
@@ -344,12 +352,12 @@ def test_train_noised_chooses_what_the_forward_process_noises(noised, random_smo
 
 @pytest.mark.parametrize("perturb, fraction", [((0.0, 0, 0.0), 0.0), ((1.0, 2, 2.0), 0.0),
                                                ((1.0, 2, 2.0), 1.0)])
-def test_train_noised_perturbed(perturb, fraction, random_smoke_batch, monkeypatch):
+def test_train_noised_perturbed(perturb, fraction, random_smoke_batch, monkeypatch, lean_smoke):
     # As above (no noise, identity U-Net): the refined map is the degraded ground truth. At
     # zero strength it is the ground truth; at the default strengths it is off by a little
     # (ramp, shift by <= 2 px, offset field <= 2 px); with every example taking the initial
     # map instead (fraction 1) it is the initial map.
-    c = load_config("configs/smoke.py")
+    c = lean_smoke()
     c.diffusion.train_noised = "perturbed"
     c.diffusion.train_perturb = perturb
     c.diffusion.train_perturb_initial_fraction = fraction
