@@ -83,13 +83,12 @@ def test_runner_tiny_budget_writes_tables_and_skips_finished_rows(tmp_path, caps
     out = tmp_path / "abl"
     argv = ["--table", "refinement", "--recipe", os.path.join(REPO, "configs", "smoke.py"),
             "--out", str(out), "--seeds", "0", "--train_steps", "2",
-            "--only", "none,cnn",
+            "--only", "none",  # one trained row; build_table's ordering of many is tested above
             "--datasets", "synthetic", "--eval_pairs", "1", "--set", "train.batch_size=2",
             "--set", "model.scales=1", "--set", "model.cond_dini_guided=False"]  # half the compile
     tables = ablations.main(argv)
     t = tables["refinement"]
-    assert t["partial"] and [r["name"] for r in t["rows"]] == [
-        "Initial disparity, no refinement", "CNN, D_ini + C', 1 update"]
+    assert t["partial"] and [r["name"] for r in t["rows"]] == ["Initial disparity, no refinement"]
     for ext in ("json", "md", "png"):
         assert (out / f"table_refinement.{ext}").stat().st_size > 0
     with open(out / "table_refinement.json") as f:
@@ -98,11 +97,11 @@ def test_runner_tiny_budget_writes_tables_and_skips_finished_rows(tmp_path, caps
     assert math.isfinite(saved["rows"][0]["ours"]["synthetic"]["all_epe"])
     assert "synthetic" in saved["sgbm"]
     rows = sorted(os.listdir(out / "rows"))
-    assert len(rows) == 2 and all("steps2" in r for r in rows)
+    assert len(rows) == 1 and all("steps2" in r for r in rows)
     capsys.readouterr()
     again = ablations.main(argv)
     log = capsys.readouterr().out
-    assert log.count("done, skipped") == 2
+    assert log.count("done, skipped") == 1
     assert again["refinement"]["rows"] == t["rows"]
 
 
