@@ -64,18 +64,21 @@ def random_smoke_batch():
 LEAN = {"scales": 1, "cond_dini_guided": False}
 
 
-@pytest.fixture
-def lean_smoke():
-    """A function () -> the smoke config with LEAN's model fields."""
+def lean_smoke_config():
+    """The smoke config with LEAN's model fields."""
     from stereodiff_jax.config_utils import load_config
 
-    def make():
-        c = load_config(os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(
-            __file__))), "configs", "smoke.py"))
-        for k, v in LEAN.items():
-            c.model[k] = v
-        return c
-    return make
+    c = load_config(os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                                 "configs", "smoke.py"))
+    for k, v in LEAN.items():
+        c.model[k] = v
+    return c
+
+
+@pytest.fixture
+def lean_smoke():
+    """The function lean_smoke_config, for tests that take it as a fixture."""
+    return lean_smoke_config
 
 
 # `make test-fast` (-m "not slow"): the files that train, evaluate or export a network are
@@ -94,14 +97,14 @@ def pytest_collection_modifyitems(config, items):
 
 
 # STEREODIFF_TEST_PROFILE=FILE: one JSON line per test with the seconds this process spent
-# in XLA compilation and in tracing (JAX's own timing log records), to see where the
-# suite's time goes (`pytest --durations` gives the wall time of each test).
+# in XLA compilation and the number of programs it compiled (from JAX's own timing log
+# records), to see where the suite's time goes (`pytest --durations` gives the wall time).
 if os.environ.get("STEREODIFF_TEST_PROFILE"):
     import json as _json
     import logging as _logging
     import re as _re
 
-    _spent = {"compile_s": 0.0, "compiles": 0, "trace_s": 0.0}
+    _spent = {"compile_s": 0.0, "compiles": 0}
 
     class _TimingLog(_logging.Handler):
         def emit(self, record):
@@ -110,9 +113,6 @@ if os.environ.get("STEREODIFF_TEST_PROFILE"):
             if m:
                 _spent["compile_s"] += float(m.group(1))
                 _spent["compiles"] += 1
-            m = _re.search(r"Finished tracing \+ transforming .* in ([\d.e-]+) ?s", msg)
-            if m:
-                _spent["trace_s"] += float(m.group(1))
 
     for _name in ("jax._src.dispatch", "jax._src.interpreters.pxla", "jax._src.pjit"):
         _logger = _logging.getLogger(_name)

@@ -6,6 +6,7 @@ import os
 
 import pytest
 
+from conftest import LEAN
 from stereodiff_jax import ablations
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -84,8 +85,8 @@ def test_runner_tiny_budget_writes_tables_and_skips_finished_rows(tmp_path, caps
     argv = ["--table", "refinement", "--recipe", os.path.join(REPO, "configs", "smoke.py"),
             "--out", str(out), "--seeds", "0", "--train_steps", "2",
             "--only", "none",  # one trained row; build_table's ordering of many is tested above
-            "--datasets", "synthetic", "--eval_pairs", "1", "--set", "train.batch_size=2",
-            "--set", "model.scales=1", "--set", "model.cond_dini_guided=False"]  # half the compile
+            "--datasets", "synthetic", "--eval_pairs", "1", "--set", "train.batch_size=2"]
+    argv += [x for k, v in LEAN.items() for x in ("--set", f"model.{k}={v}")]  # conftest.py
     tables = ablations.main(argv)
     t = tables["refinement"]
     assert t["partial"] and [r["name"] for r in t["rows"]] == ["Initial disparity, no refinement"]

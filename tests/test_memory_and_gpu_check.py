@@ -8,8 +8,8 @@ import jax
 import jax.numpy as jnp
 import pytest
 
+from conftest import LEAN, lean_smoke_config
 from stereodiff_jax import memory
-from stereodiff_jax.config_utils import load_config
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -26,25 +26,18 @@ def test_largest_op_bytes_counts_inputs_and_outputs_of_the_biggest_equation():
     assert memory.largest_op_bytes(jaxpr2.jaxpr) >= (8 * 32 + 32 * 64 + 8 * 64) * 4
 
 
-def _lean():
-    from conftest import LEAN
-
-    c = load_config("configs/smoke.py")
-    for k, v in LEAN.items():  # the estimate's parts do not depend on the pyramid
-        c.model[k] = v
-    return c
-
-
 @pytest.fixture(scope="module")
 def table():
-    return {r["setting"]: r for r in memory.settings_table(_lean(), 1, 64, 128, flops=False)}
+    # the estimate's parts do not depend on the pyramid: the lean config (conftest.py)
+    return {r["setting"]: r for r in memory.settings_table(lean_smoke_config(), 1, 64, 128,
+                                                           flops=False)}
 
 
 def test_estimate_state_is_parameters_gradients_adam_and_ema(table):
     from stereodiff_jax import train_step as step_lib
     from stereodiff_jax.models.stereodiffuer import count_params
 
-    c = _lean()
+    c = lean_smoke_config()
     st = jax.eval_shape(lambda k: step_lib.create_train_state(c, k), jax.random.PRNGKey(0))
     n = count_params(st.params)
     # params + grads + Adam mu, nu + EMA, float32; the batch: 2 uint8 images, disp, valid
@@ -75,9 +68,9 @@ def test_gpu_check_tiny_writes_every_section(tmp_path):
     out = tmp_path / "check.json"
     # float32 only: the bfloat16 rows run the same code with another compute dtype, whose
     # training and predict tests/test_mixed_precision.py checks
+    lean = [x for k, v in LEAN.items() for x in ("--set", f"model.{k}={v}")]  # conftest.py
     gpu_check.main(["--tiny", "--out", str(out), "--steps", "4", "--repeats", "1",
-                    "--dtypes", "float32", "--set", "model.scales=1",
-                    "--set", "model.cond_dini_guided=False"])  # conftest.LEAN: half the compile
+                    "--dtypes", "float32", *lean])
     rep = json.loads(out.read_text())
     assert set(rep) == {"device", "predict", "train_step"}
     assert rep["device"]["backend"] == jax.default_backend()

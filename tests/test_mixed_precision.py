@@ -6,6 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from conftest import lean_smoke_config
 from stereodiff_jax import inference
 from stereodiff_jax import train_step as step_lib
 from stereodiff_jax.config_utils import load_config
@@ -21,13 +22,9 @@ LOSS_MEAN_REL = 0.03
 
 
 def _config(dtype, lean=False):
-    """The smoke config (`lean`: with conftest.LEAN's fields); "bfloat16" is gpu_check's
+    """The smoke config (`lean`: conftest.lean_smoke_config); "bfloat16" is gpu_check's
     24 GB setting (bfloat16 + remat; remat changes memory, not the arithmetic)."""
-    from conftest import LEAN
-
-    c = load_config("configs/smoke.py")
-    for k, v in (LEAN.items() if lean else ()):
-        c.model[k] = v
+    c = lean_smoke_config() if lean else load_config("configs/smoke.py")
     c.model.compute_dtype = dtype
     c.model.remat = dtype == "bfloat16"
     c.train.num_steps = STEPS

@@ -14,6 +14,7 @@ import pytest
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from conftest import LEAN
 from stereodiff_jax import train_step as step_lib
 from stereodiff_jax.checkpoint import (
     Checkpointer,
@@ -31,13 +32,11 @@ pytestmark = [pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExcepti
                                          "was never awaited:RuntimeWarning")]
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-# The loop's mechanics do not depend on the network: the smoke config with one cost-volume
-# scale and no guided-upsampling cue (half its training step's compile time), 6 steps of
-# batch 2, a checkpoint every 2.
+# The loop's mechanics do not depend on the network: the lean smoke config (conftest.py),
+# 6 steps of batch 2, a checkpoint every 2.
 COMMON = ["--config.train.num_steps=6", "--config.train.checkpoint_every_steps=2",
           "--config.train.log_every_steps=2", "--config.data.val_size=0",
-          "--config.train.batch_size=2", "--config.model.scales=1",
-          "--config.model.cond_dini_guided=False"]
+          "--config.train.batch_size=2"] + [f"--config.model.{k}={v}" for k, v in LEAN.items()]
 TRAIN_TOOL = os.path.join(os.path.dirname(sys.executable), "stereodiff-train")
 EVALUATE_TOOL = os.path.join(os.path.dirname(sys.executable), "stereodiff-evaluate")
 
