@@ -40,7 +40,7 @@ import jax, jax.numpy as jnp
 f = jax.jit(lambda x: jnp.sin(x) * 2.0 + 1.0)  # a 128 MiB output, allocated on every call
 x = jnp.ones((32 * 1024 * 1024,), jnp.float32)
 faults = []
-for _ in range(24):
+for _ in range(48):
     r0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     y = f(x)
     y.block_until_ready()
@@ -53,9 +53,11 @@ print(json.dumps({"applied": host_memory.applied, "faults": faults}))
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc malloc only")
 def test_large_buffers_are_reused_instead_of_faulted_in_on_every_call():
     def probe(extra_env):
+        # JAX's own defaults, not the suite's (conftest.py exports its compilation cache and
+        # jax_disable_most_optimizations for the subprocesses of other tests)
         env = {k: v for k, v in os.environ.items()
-               if k not in ("GLIBC_TUNABLES", "JAX_PLATFORMS", host_memory.DISABLE_ENV)
-               and not k.startswith("MALLOC_")}
+               if k not in ("GLIBC_TUNABLES", host_memory.DISABLE_ENV)
+               and not k.startswith(("MALLOC_", "JAX_"))}
         env.update(extra_env, PYTHONPATH=_REPO)
         out = subprocess.run([sys.executable, "-c", _PROBE], env=env, capture_output=True,
                              text=True, timeout=300)
@@ -70,6 +72,7 @@ def test_large_buffers_are_reused_instead_of_faulted_in_on_every_call():
     pages = 32 * 1024 * 1024 * 4 // 4096  # 32,768 pages of 4 KiB in the output
     # Without the settings every call maps the output afresh and touches each page. With
     # them the heap grows for a few calls before its freed blocks are taken again (for 2 to
-    # 12 calls in the runs here), then the calls reuse its pages: most fault nothing.
+    # 12 calls in the runs here, and in one run beside another pytest worker for at least
+    # 12 of 23), then the calls reuse its pages: most of 48 calls fault nothing.
     assert min(off["faults"][1:]) > pages // 2, off
     assert statistics.median(on["faults"][1:]) < pages // 20, on
