@@ -229,8 +229,8 @@ def create_train_state(config: ml_collections.ConfigDict, key: jax.Array) -> Tra
     """Initialises parameters at the config's crop size and the Adam state.
 
     One compiled program: built op by op, the optimiser's zeros and the EMA's copies would
-    each compile a small program per parameter shape (about 200 compiles for the smoke
-    config, a few seconds of a run's start)."""
+    each compile a small program per parameter shape (about 100 for the smoke config: a
+    6-step run compiled 198 programs before, 93 after)."""
     cfg = model_config(config)
     h, w = config.train.crop_size
     ema = float(config.train.get("ema_decay", 0.0)) > 0
