@@ -10,7 +10,9 @@ upsampling, the refinement's non-learned cue) are scored: EPE, bad-3 and the pap
 Held-out data that no config trains on:
   - `synthetic`: our generator with another seed (synthetic_seed + 1), 160 x 320 frames;
   - `planes`: the second generator (`stereodiff_jax.data.synthetic_planes`), 240 x 480;
-  - `motorcycle`: the real Middlebury 2014 pair that scikit-image ships (741 x 500).
+  - `motorcycle`: the real Middlebury 2014 pair that scikit-image ships (741 x 500);
+  - `real`: the 20 real pairs of ../shared/data/real (when that folder exists), with the
+    rescaling protocol, as means over pairs (`heldout.RESCALED`).
 OpenCV SGBM is scored once on the same pairs and drawn as a line.
 
 Writes OUT.json ({"config", "records": [{step, train_minutes, <dataset>: {method: metrics}}],
@@ -76,8 +78,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--out", required=True, help="output path without extension (.json, .png)")
     ap.add_argument("--eval_every_minutes", type=float, default=3.0)
     ap.add_argument("--eval_pairs", type=int, default=8, help="held-out synthetic pairs")
-    ap.add_argument("--datasets", default="synthetic,planes,motorcycle",
-                    help="comma-separated held-out sets to score")
+    ap.add_argument("--datasets", default=None,
+                    help="comma-separated held-out sets to score (default: synthetic, planes, "
+                         "motorcycle, and real when its folder exists)")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="config override, e.g. --set train.num_steps=2000 (Python literal)")
     args = ap.parse_args(argv)
@@ -94,8 +97,9 @@ def main(argv=None) -> dict:
     apply_overrides(config, parse_overrides(args.set))
     os.makedirs(os.path.dirname(os.path.abspath(args.out)) or ".", exist_ok=True)
     json_path = args.out + ".json"
-    sources = held_out_sources(config, args.eval_pairs)
-    wanted = [n for n in args.datasets.split(",") if n]
+    sources = held_out_sources(config, args.eval_pairs, with_real=True)
+    wanted = ([n for n in args.datasets.split(",") if n] if args.datasets is not None
+              else list(sources))
     unknown = set(wanted) - set(sources)
     if unknown:
         raise SystemExit(f"--datasets: unknown {sorted(unknown)}; choose from {sorted(sources)}")
@@ -110,9 +114,13 @@ def main(argv=None) -> dict:
         from stereodiff_jax import evaluation
 
         curve["sgbm"] = {}
+        from stereodiff_jax.heldout import RESCALED
+
         for name, src in sources.items():
-            rep = evaluation.evaluate_source(None, config, src, name=name, num_figures=0)
-            curve["sgbm"][name] = summarise(rep)["sgbm"]
+            rep = evaluation.evaluate_source(None, config, src, name=name, num_figures=0,
+                                             rescale=name in RESCALED)
+            curve["sgbm"][name] = summarise(
+                rep, "image_mean" if name in RESCALED else "pooled")["sgbm"]
 
     def save():
         tmp = json_path + ".tmp"

@@ -166,5 +166,21 @@ def get_config() -> ml_collections.ConfigDict:
     # contrast, brightness shared; per-view colour gains; pipeline.photometric_jitter); 0 =
     # none, the paper's crops-only augmentation.
     da.photometric = 0.0
+    # Ours: scenes with natural image statistics (data.train = "natural";
+    # stereodiff_jax.data.natural): "objects" (tens of photo-textured surfaces) or
+    # "single_image" (one photograph warped through layered disparity), natural_mix the
+    # fraction drawn from the other family; rendered at synthetic_hw, natural_size pairs.
+    da.natural_family = "objects"
+    da.natural_mix = 0.0
+    da.natural_size = 40000
+    da.natural_max_disp_range = (0.3, 0.95)  # each scene's largest disparity, fractions of D
+    # Ours: RAFT-Stereo / IGEV augmentations (pipeline.Augment; all 0 = crops only): log2
+    # scale range and stretch before the crop; per-view colour strength, blur / noise
+    # probability and the probability of occluding patches in the right view after it.
+    da.aug_scale = (0.0, 0.0)
+    da.aug_stretch = 0.0
+    da.aug_color = 0.0
+    da.aug_noise_blur = 0.0
+    da.aug_eraser = 0.0
     da.worker_count = 0  # grain worker processes (0 = in the training process)
     return c

@@ -105,9 +105,9 @@ def evaluate_source(variables, config, source, *, name: str, num_steps: Optional
                     num_figures: int = 4, with_sgbm: bool = True,
                     runtime_steps: Sequence[int] = (), key=None,
                     pad_fill: Optional[str] = None, progress: bool = False,
-                    uncertainty_samples: int = 0) -> dict:
-    """Scores `source` and returns {"methods": {method: summary}, "runtime_s", "num_pairs",
-    "gt_beyond_max_disp_fraction", "ndisp_above_max_disp"}.
+                    uncertainty_samples: int = 0, rescale: bool = False) -> dict:
+    """Scores `source` and returns {"methods": {method: summary}, "per_pair", "runtime_s",
+    "num_pairs", "gt_beyond_max_disp_fraction", "ndisp_above_max_disp"}.
 
     Each summary is `ErrorAccumulator.summary()`: pooled and image_mean, per region.
     With `variables=None` only SGBM is scored (a reference computed once).
@@ -116,11 +116,19 @@ def evaluate_source(variables, config, source, *, name: str, num_steps: Optional
       refined row is then their mean) and adds "uncertainty": the sparsification / AUSE /
       Spearman summary (`uncertainty.UncertaintyAccumulator`) of three maps: the seed
       spread, 1 - confidence and abs(refined - initial), against the refined map's error.
+    rescale: the real-set protocol for pairs whose disparities exceed the model's range D:
+      each pair is downscaled (area) by s = `protocol_scale(max GT, D)`, predicted, and the
+      maps upsampled back (bilinear) and divided by s, so every error is in pixels of the
+      stored pair; every pixel with ground truth is scored, and SGBM runs at the native
+      size over `sgbm_range(max GT)` disparities.
+    "per_pair": one `_pair_record` per pair with ground truth (EPE, bad-2, bad-3 on all and
+    noc pixels per method); `real_summary` turns it into means over pairs and SGBM wins.
     """
     if variables is None:
         if not with_sgbm:
             raise ValueError("variables=None scores SGBM only; with_sgbm must be True")
-        return _score_sgbm_only(config, source, name=name, max_pairs=max_pairs)
+        return _score_sgbm_only(config, source, name=name, max_pairs=max_pairs,
+                                rescale=rescale)
     D = float(config.model.max_disp)
     steps = int(num_steps or config.diffusion.num_steps)
     n = len(source) if max_pairs is None else min(len(source), int(max_pairs))
@@ -144,31 +152,37 @@ def evaluate_source(variables, config, source, *, name: str, num_steps: Optional
         from tqdm import tqdm
 
         pairs = tqdm(pairs, desc=f"evaluate {name}", unit="pair", dynamic_ncols=True)
+    per_pair = []
     for i in pairs:
         s = source[i]
-        range_check.update(s)
-        pred = inference.predict(variables, s["left"], s["right"], config=config,
-                                 num_steps=steps, key=key, pad_fill=pad_fill,
-                                 num_samples=max(K, 1), with_guided="guided" in accs)
-        sg = baselines.sgbm(s["left"], s["right"], max_disp=int(D)) if with_sgbm else None
+        scale = protocol_scale(_gt_max(s), D) if rescale else 1.0
+        if not rescale:
+            range_check.update(s)
+        pred = predict_rescaled(variables, s["left"], s["right"], scale, config=config,
+                                num_steps=steps, key=key, pad_fill=pad_fill,
+                                num_samples=max(K, 1), with_guided="guided" in accs)
+        sg = None
+        if with_sgbm:
+            sg = baselines.sgbm(s["left"], s["right"],
+                                max_disp=sgbm_range(_gt_max(s)) if rescale else int(D))
         if "disp" in s:
-            m = _masks(s, D, bounded)
+            m = _masks(s, np.inf if rescale else D, bounded)
             gt = np.where(m["all"], s["disp"], 0.0)
-            accs["initial"].update(pred.initial, gt, m)
-            accs["refined"].update(pred.refined, gt, m)
-            if "guided" in accs:
-                accs["guided"].update(pred.guided, gt, m)
+            maps = {"initial": pred.initial, "refined": pred.refined, "guided": pred.guided,
+                    "sgbm": sg}
+            for meth, acc in accs.items():
+                acc.update(maps[meth], gt, m)
             if unc is not None:
                 unc.update(uncertainty_maps(pred), np.abs(pred.refined - gt), m["all"])
-            if with_sgbm:
-                accs["sgbm"].update(sg, gt, m)
+            per_pair.append(_pair_record(s, scale, {k: maps[k] for k in accs}, gt, m))
         if out_dir and i < num_figures:
             from stereodiff_jax.data.io import write_image
 
             write_image(os.path.join(out_dir, f"{name}_{i:03d}.png"), figure(s, pred, sg, D))
     report = {"num_pairs": n, "num_steps": steps,
               "methods": {m: a.summary() for m, a in accs.items()},
-              **range_check.finish()}
+              "per_pair": per_pair, "rescaled": bool(rescale),
+              **({} if rescale else range_check.finish())}
     if unc is not None:
         report["uncertainty"] = unc.summary()
         report["uncertainty_samples"] = K
@@ -187,16 +201,148 @@ def evaluate_source(variables, config, source, *, name: str, num_steps: Optional
     return report
 
 
-def _score_sgbm_only(config, source, *, name: str, max_pairs: Optional[int]) -> dict:
+PROTOCOL_FILL = 0.94  # the rescaled pair's largest disparity as a fraction of D
+
+
+def protocol_scale(gt_max: float, max_disp: float) -> float:
+    """s = min(1, 0.94 D / max GT): the downscaling that brings a pair inside the model's
+    range (1 for a pair without ground truth)."""
+    if not np.isfinite(gt_max) or gt_max <= 0:
+        return 1.0
+    return float(min(1.0, PROTOCOL_FILL * float(max_disp) / float(gt_max)))
+
+
+def sgbm_range(gt_max: float) -> int:
+    """SGBM's numDisparities for a pair: the next multiple of 16 above 1.1 x max GT."""
+    return int(16 * (int(1.1 * max(float(gt_max), 0.0)) // 16 + 1))
+
+
+def _gt_max(sample: dict) -> float:
+    if "gt_max" in sample:
+        return float(sample["gt_max"])
+    if "disp" not in sample:
+        return 0.0
+    v = sample["valid"].astype(bool) & np.isfinite(sample["disp"])
+    return float(sample["disp"][v].max()) if v.any() else 0.0
+
+
+def predict_rescaled(variables, left: np.ndarray, right: np.ndarray, scale: float,
+                     **predict_kw) -> inference.Prediction:
+    """`inference.predict` on the pair downscaled by `scale` (area interpolation), every
+    map upsampled back to the pair's size (bilinear) and the disparities divided by the
+    horizontal factor actually used; `scale` 1 is `predict` itself."""
+    if scale >= 1.0:
+        return inference.predict(variables, left, right, **predict_kw)
+    import cv2
+
+    H, W = left.shape[:2]
+    w, h = max(1, int(round(W * scale))), max(1, int(round(H * scale)))
+    small = [cv2.resize(np.ascontiguousarray(x), (w, h), interpolation=cv2.INTER_AREA)
+             for x in (left, right)]
+    pred = inference.predict(variables, small[0], small[1], **predict_kw)
+    sx = w / W
+
+    def up(x, disparity: bool):
+        if x is None:
+            return None
+        y = cv2.resize(np.asarray(x, np.float32), (W, H), interpolation=cv2.INTER_LINEAR)
+        return y / np.float32(sx) if disparity else y
+
+    return inference.Prediction(refined=up(pred.refined, True), initial=up(pred.initial, True),
+                                confidence=up(pred.confidence, False),
+                                samples_std=up(pred.samples_std, True),
+                                guided=up(pred.guided, True))
+
+
+PAIR_METRICS = ("epe", "bad_2px", "bad_3px")
+
+
+def _pair_record(sample: dict, scale: float, maps: dict, gt: np.ndarray, masks: dict) -> dict:
+    """{"id", "dataset", "scale", method: {region: {metric: value}}} for one pair, on the
+    all and (where the pair has a mask) noc regions."""
+    rec = {"id": str(sample.get("id", "?")), "dataset": str(sample.get("dataset", "")),
+           "scale": float(scale)}
+    for meth, pred in maps.items():
+        rec[meth] = {}
+        for region in ("all", "noc"):
+            if region in masks and np.asarray(masks[region]).any():
+                e = metrics.disparity_errors(pred, gt, masks[region])
+                rec[meth][region] = {k: float(e[k]) for k in PAIR_METRICS}
+    return rec
+
+
+def real_summary(report: dict) -> dict:
+    """Means over pairs from `report["per_pair"]`, per dataset and over all pairs.
+
+    Returns {group: {"num_pairs", method: {region: {metric: mean}}, "beats_sgbm": {method:
+    pairs whose all-pixel EPE is below SGBM's}}}, group "all" plus one per dataset name.
+    """
+    recs = report.get("per_pair", [])
+    groups = {"all": recs}
+    for r in recs:
+        groups.setdefault(r.get("dataset") or "unknown", []).append(r)
+    methods = [m for m in report["methods"]]
+    out = {}
+    for g, rs in groups.items():
+        summ = {"num_pairs": len(rs)}
+        for meth in methods:
+            summ[meth] = {}
+            for region in ("all", "noc"):
+                vals = [r[meth][region] for r in rs if region in r.get(meth, {})]
+                if vals:
+                    summ[meth][region] = {k: float(np.mean([v[k] for v in vals]))
+                                          for k in PAIR_METRICS}
+                    summ[meth][region]["num_pairs"] = len(vals)
+        if "sgbm" in methods:
+            summ["beats_sgbm"] = {
+                meth: int(sum(r[meth]["all"]["epe"] < r["sgbm"]["all"]["epe"] for r in rs))
+                for meth in methods if meth != "sgbm"}
+        out[g] = summ
+    return out
+
+
+def format_real(name: str, report: dict) -> str:
+    """The real set's tables: per pair (EPE / bad-3 per method) and the means over pairs per
+    dataset, with the number of pairs each method beats SGBM on."""
+    methods = list(report["methods"])
+    lines = [f"### {name}: {report['num_pairs']} pairs, {report['num_steps']} steps, means "
+             "over pairs (all pixels with ground truth; noc where a mask exists)", "",
+             "| dataset | pairs | method | EPE | bad-2 (%) | bad-3 (%) | noc EPE | noc bad-3 (%) "
+             "| beats SGBM |", "|" + "---|" * 9]
+    for g, summ in real_summary(report).items():
+        for meth in methods:
+            a, nc = summ[meth].get("all", {}), summ[meth].get("noc", {})
+            wins = summ.get("beats_sgbm", {}).get(meth)
+            lines.append(f"| {g} | {summ['num_pairs']} | {meth} | {_num(a.get('epe'))} "
+                         f"| {_pct(a.get('bad_2px'))} | {_pct(a.get('bad_3px'))} "
+                         f"| {_num(nc.get('epe'))} | {_pct(nc.get('bad_3px'))} "
+                         f"| {'-' if wins is None else wins} |")
+    lines += ["", "| pair | scale | " + " | ".join(f"{m} EPE" for m in methods) + " | "
+              + " | ".join(f"{m} bad-3 (%)" for m in methods) + " |",
+              "|" + "---|" * (2 + 2 * len(methods))]
+    for r in report.get("per_pair", []):
+        lines.append(f"| {r['id']} | {r['scale']:.3f} | "
+                     + " | ".join(_num(r[m]["all"]["epe"]) for m in methods) + " | "
+                     + " | ".join(_pct(r[m]["all"]["bad_3px"]) for m in methods) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _score_sgbm_only(config, source, *, name: str, max_pairs: Optional[int],
+                     rescale: bool = False) -> dict:
     D = float(config.model.max_disp)
     n = len(source) if max_pairs is None else min(len(source), int(max_pairs))
     acc = metrics.ErrorAccumulator()
+    per_pair = []
     for i in range(n):
         s = source[i]
-        m = _masks(s, D, name in BOUNDED_SOURCES)
-        acc.update(baselines.sgbm(s["left"], s["right"], max_disp=int(D)),
-                   np.where(m["all"], s["disp"], 0.0), m)
-    return {"num_pairs": n, "methods": {"sgbm": acc.summary()}}
+        m = _masks(s, np.inf if rescale else D, name in BOUNDED_SOURCES)
+        gt = np.where(m["all"], s["disp"], 0.0)
+        sg = baselines.sgbm(s["left"], s["right"],
+                            max_disp=sgbm_range(_gt_max(s)) if rescale else int(D))
+        acc.update(sg, gt, m)
+        per_pair.append(_pair_record(s, 1.0, {"sgbm": sg}, gt, m))
+    return {"num_pairs": n, "methods": {"sgbm": acc.summary()}, "per_pair": per_pair,
+            "rescaled": bool(rescale)}
 
 
 def headline(report: dict) -> dict:

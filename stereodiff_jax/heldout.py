@@ -5,39 +5,55 @@ Used by the learning curves (benchmarks/learning_curve.py) and the ablation runn
   - `synthetic`: our generator with another seed (synthetic_seed + 1), at the config's
     synthetic frame size;
   - `planes`: the second generator (`stereodiff_jax.data.synthetic_planes`), 240 x 480;
-  - `motorcycle`: the real Middlebury 2014 pair that scikit-image ships (741 x 500).
+  - `motorcycle`: the real Middlebury 2014 pair that scikit-image ships (741 x 500);
+  - `real`: the real evaluation set (20 pairs, `datasets.RealPairs`), when its folder
+    exists: `REAL_ROOT` (../shared/data/real beside the repository, or the
+    STEREODIFF_REAL_ROOT variable), scored with the rescaling protocol and reported as
+    means over pairs.
 """
 
 from __future__ import annotations
 
+import os
 from typing import Optional
+
+REAL_ROOT = os.environ.get("STEREODIFF_REAL_ROOT") or os.path.join(
+    os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))),
+    "..", "shared", "data", "real")
+RESCALED = ("real",)  # sources scored with the rescaling protocol, as means over pairs
 
 METRICS = ("epe", "bad_3px")
 REGIONS = ("all", "edge", "non_edge")
 
 
-def held_out_sources(config, pairs: int) -> dict:
+def held_out_sources(config, pairs: int, with_real: bool = False) -> dict:
+    """{name: source}; `with_real` adds "real" when its folder exists."""
     from stereodiff_jax.data.datasets import BundledMiddlebury
     from stereodiff_jax.data.synthetic import SyntheticStereo
     from stereodiff_jax.data.synthetic_planes import PlanesStereo
 
     D = float(config.model.max_disp)
     hw = tuple(int(v) for v in config.data.synthetic_hw)
-    return {
+    out = {
         "synthetic": SyntheticStereo(size=pairs, height=hw[0], width=hw[1], max_disp=D,
                                      seed=int(config.data.synthetic_seed) + 1,
                                      object_range=tuple(config.data.synthetic_object_range)),
         "planes": PlanesStereo(size=max(pairs // 2, 1), height=240, width=480, max_disp=D),
         "motorcycle": BundledMiddlebury(),
     }
+    if with_real and os.path.isdir(REAL_ROOT):
+        from stereodiff_jax.data.datasets import RealPairs
+
+        out["real"] = RealPairs(REAL_ROOT)
+    return out
 
 
-def summarise(report: dict) -> dict:
+def summarise(report: dict, pool: str = "pooled") -> dict:
     """An `evaluation.evaluate_source` report -> {method: {"<region>_<metric>": value}}
-    (pooled over pixels; bad_3px in %)."""
+    (pool "pooled": over pixels; "image_mean": means over pairs; bad_3px a fraction)."""
     out = {}
     for method, summ in report["methods"].items():
-        pooled = summ["pooled"]
+        pooled = summ[pool]
         out[method] = {f"{reg}_{m}": pooled[reg][m] for reg in REGIONS if reg in pooled
                        for m in METRICS}
     return out
@@ -50,8 +66,11 @@ def score(variables, config, sources: dict, *, with_sgbm: bool,
 
     res = {}
     for name, src in sources.items():
+        rescale = name in RESCALED
         rep = evaluation.evaluate_source(variables, config, src, name=name,
                                          num_steps=num_steps, num_figures=0,
-                                         with_sgbm=with_sgbm)
-        res[name] = summarise(rep)
+                                         with_sgbm=with_sgbm, rescale=rescale)
+        res[name] = summarise(rep, "image_mean" if rescale else "pooled")
+        if rescale and with_sgbm and variables is not None:
+            res[name]["beats_sgbm"] = evaluation.real_summary(rep)["all"]["beats_sgbm"]
     return res

@@ -70,6 +70,20 @@ def build_source(config: ml_collections.ConfigDict, which: str = "train"):
                                if which == "train" else (1.0, 1.0),
                                variety=synthetic_variety(config) if which == "train"
                                else Variety())
+    if name == "natural":
+        from stereodiff_jax.data.natural import NaturalStereo, SceneSettings
+
+        try:
+            settings = SceneSettings(
+                family=str(d.get("natural_family", "objects")),
+                max_disp_range=tuple(d.get("natural_max_disp_range", (0.3, 0.95))))
+        except ValueError as e:
+            raise ValueError(f"config.data.natural_*: {e}") from None
+        size = int(d.get("natural_size", 40000)) if which == "train" else max(int(d.val_size), 1)
+        return NaturalStereo(size=size, height=hw[0], width=hw[1],
+                             max_disp=float(config.model.max_disp),
+                             seed=int(d.synthetic_seed) + (0 if which == "train" else 1),
+                             settings=settings, mix=float(d.get("natural_mix", 0.0)))
     if name == "sceneflow":
         return datasets.SceneFlow(d.sceneflow_root, "train" if which == "train" else "test",
                                   passes=tuple(d.sceneflow_passes),
@@ -87,6 +101,20 @@ def build_source(config: ml_collections.ConfigDict, which: str = "train"):
 
         return PackedSource(d.tfds_name, d.tfds_dir, "train" if which == "train" else "validation")
     raise ValueError(f"config.data.{which} = {name!r} is not a known source")
+
+
+def augment_settings(config: ml_collections.ConfigDict) -> Optional[pipeline.Augment]:
+    """The training loader's `pipeline.Augment` from config.data.aug_* (None when all off)."""
+    d = config.data
+    try:
+        aug = pipeline.Augment(scale=tuple(float(v) for v in d.get("aug_scale", (0.0, 0.0))),
+                               stretch=float(d.get("aug_stretch", 0.0)),
+                               color=float(d.get("aug_color", 0.0)),
+                               noise_blur=float(d.get("aug_noise_blur", 0.0)),
+                               eraser=float(d.get("aug_eraser", 0.0)))
+    except ValueError as e:
+        raise ValueError(f"config.data: {e}") from None
+    return aug if aug.spatial or aug.views else None
 
 
 def synthetic_variety(config: ml_collections.ConfigDict) -> Variety:
@@ -332,7 +360,8 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, progress: bool = T
     loader = pipeline.make_train_loader(source, batch_size=local_batch, crop=t_cfg.crop_size,
                                         seed=int(config.seed),
                                         worker_count=int(config.data.worker_count),
-                                        photometric=float(config.data.get("photometric", 0.0)))
+                                        photometric=float(config.data.get("photometric", 0.0)),
+                                        augment=augment_settings(config))
     it = iter(loader)
     if data_state is not None:
         it.set_state(data_state)

@@ -132,3 +132,35 @@ def test_uncertainty_outputs_in_dataset_and_own_pair_modes(tmp_path):
     sd = io.read_pfm(tmp_path / "own" / "uncertainty.pfm")
     assert sd.shape == (64, 128) and np.isfinite(sd).all() and (sd >= 0).all()
     assert io.read_image(tmp_path / "own" / "uncertainty_color.png").shape == (64, 128, 3)
+
+
+def test_real_set_mode_rescales_and_reports_means_over_pairs(tmp_path):
+    """--dataset real: a pair inside the model's range is predicted as it is, one beyond it
+    (GT up to 120 px, D = 64) at half size; both sizes compile the own-pair test's program."""
+    rng = np.random.default_rng(1)
+    for name, (H, W), top, ds in (("near", (70, 90), 30.0, "A"), ("far", (140, 180), 120.0, "B")):
+        d = np.linspace(top / 4, top, W, dtype=np.float32)[None].repeat(H, 0)
+        d[:5] = np.inf  # no ground truth there
+        f = tmp_path / "real" / name
+        f.mkdir(parents=True)
+        io.write_image(f / "im0.png", rng.integers(0, 256, (H, W, 3), dtype=np.uint8))
+        io.write_image(f / "im1.png", rng.integers(0, 256, (H, W, 3), dtype=np.uint8))
+        io.write_pfm(f / "disp0GT.pfm", d)
+        (f / "meta.json").write_text(json.dumps({"dataset": ds}))
+    out = tmp_path / "out"
+    full = evaluate.main(["--config", SMOKE, "--dataset", "real", "--root", str(tmp_path / "real"),
+                          "--out", str(out), "--steps", "2", "--num_figures", "0"])
+    rep = full["real"]
+    pairs = {r["id"]: r for r in rep["details"]["per_pair"]}
+    assert pairs["near"]["scale"] == 1.0
+    assert pairs["far"]["scale"] == pytest.approx(0.94 * 64 / 120)
+    means = rep["means_over_pairs"]
+    assert means["all"]["num_pairs"] == 2 and means["A"]["num_pairs"] == 1
+    for m in ("initial", "refined", "sgbm"):
+        assert means["all"][m]["all"]["epe"] == pytest.approx(
+            np.mean([pairs[p][m]["all"]["epe"] for p in pairs]))
+    assert set(means["all"]["beats_sgbm"]) >= {"initial", "refined"}
+    text = (out / "report.md").read_text()
+    assert "| all | 2 | refined |" in text and "| far | 0.501 |" in text
+    with pytest.raises(SystemExit, match="needs --root"):
+        evaluate.main(["--config", SMOKE, "--dataset", "real"])

@@ -5,6 +5,11 @@ Dataset mode (prints the paper's tables, writes report.json and figures to --out
     python evaluate.py --checkpoint runs/small/checkpoints --dataset synthetic --out runs/eval
     python evaluate.py --checkpoint CKPT --dataset kitti2015 --root /data/kitti2015 --split val
     python evaluate.py --checkpoint CKPT --dataset sceneflow --root /data/sceneflow --steps 12
+    python evaluate.py --checkpoint weights/small_synthetic --dataset real \
+        --root ../shared/data/real --out runs/eval_real
+The real set (a folder of pair folders, `datasets.RealPairs`) is scored with the rescaling
+protocol: each pair downscaled by s = min(1, 0.94 D / max GT), the maps upsampled back and
+divided by s; means over pairs per dataset, and the pairs each method beats SGBM on.
 
 Refinement diagnostics (does the U-Net use y, j and C'? where does refinement help?):
     python evaluate.py --checkpoint CKPT --dataset synthetic --diagnose --out runs/diag
@@ -45,7 +50,7 @@ def _parse(argv):
     ap.add_argument("--config", help="config file; default: the config saved with the checkpoint")
     ap.add_argument("--dataset", default=None, choices=[
         "synthetic", "planes", "middlebury_bundled", "sceneflow", "kitti2015", "kitti2012",
-        "middlebury", "eth3d"])
+        "middlebury", "eth3d", "real"])
     ap.add_argument("--root", default="", help="dataset root folder")
     ap.add_argument("--split", default=None, help="split (train/val/test/training...)")
     ap.add_argument("--steps", type=_positive_int, default=None,
@@ -118,6 +123,11 @@ def make_source(args, config):
         return datasets.Middlebury(args.root, split=args.split or "training")
     if d == "eth3d":
         return datasets.ETH3D(args.root, args.split or "training")
+    if d == "real":
+        if not args.root:
+            raise SystemExit("--dataset real needs --root, the folder of pair folders "
+                             "(the project's real evaluation set: ../shared/data/real)")
+        return datasets.RealPairs(args.root)
     raise SystemExit(f"unknown dataset {d}")
 
 
@@ -188,10 +198,14 @@ def main(argv=None):
         variables, config, source, name=args.dataset, num_steps=args.steps,
         max_pairs=args.max_pairs, out_dir=args.out, num_figures=args.num_figures,
         with_sgbm=not args.no_sgbm, runtime_steps=rt, progress=True,
-        uncertainty_samples=args.uncertainty or 0)
+        uncertainty_samples=args.uncertainty or 0, rescale=args.dataset == "real")
     os.makedirs(args.out, exist_ok=True)
     full = {args.dataset: dict(evaluation.headline(report), details=report)}
-    text = evaluation.format_tables(args.dataset, report)
+    if args.dataset == "real":
+        full[args.dataset]["means_over_pairs"] = evaluation.real_summary(report)
+        text = evaluation.format_real(args.dataset, report)
+    else:
+        text = evaluation.format_tables(args.dataset, report)
     if "uncertainty" in report:
         from stereodiff_jax import uncertainty
 

@@ -1,4 +1,5 @@
-"""File lists and sample loading for Scene Flow, KITTI 2012/2015, Middlebury, ETH3D.
+"""File lists and sample loading for Scene Flow, KITTI 2012/2015, Middlebury, ETH3D and a
+folder of real pairs.
 
 Every dataset is a sequence of `Sample` records (paths and metadata) with a `load(i)` that
 reads one pair into a dict of NumPy arrays:
@@ -19,6 +20,7 @@ Layouts (shared/reference/ecosystem.md section 1):
               mask0nocc.png, calib.txt; 2014 full scenes <root>/<Scene>-perfect/disp0.pfm
   ETH3D       <root>/two_view_training/<scene>/{im0,im1}.png + <root>/two_view_training_gt/
               <scene>/{disp0GT.pfm, mask0nocc.png}
+  real pairs  <root>/<pair>/{im0.png, im1.png, disp0GT.pfm, [mask0nocc.png], [meta.json]}
 
 A missing folder or file raises FileNotFoundError naming the path that was expected.
 """
@@ -348,6 +350,65 @@ class ETH3D(StereoDataset):
         with warnings.catch_warnings():  # ETH3D is grey by design; expanding it is expected
             warnings.filterwarnings("ignore", message=".*grayscale image expanded.*")
             return super().load(i)
+
+
+# ------------------------------------------------------------------ a folder of pairs
+
+
+class RealPairs(StereoDataset):
+    """A folder of pair folders, each `im0.png`, `im1.png`, `disp0GT.pfm` (inf or 0 = no
+    ground truth), optionally `mask0nocc.png` (255 = non-occluded) and `meta.json` (its
+    "dataset" names the benchmark the pair comes from). The project's real evaluation set,
+    `../shared/data/real/`, has this layout; so does any pair exported from MiddEval3.
+
+    Each loaded sample also carries "dataset" (meta.json's, else "unknown") and "gt_max"
+    (the largest valid ground-truth disparity), which the rescaling protocol of
+    `evaluation.evaluate_source(rescale=True)` needs.
+    """
+
+    name = "real"
+
+    def __init__(self, root: str, scenes: Optional[Sequence[str]] = None):
+        _need_dir(root, "real pairs")
+        names = sorted(n for n in os.listdir(root) if os.path.isdir(os.path.join(root, n)))
+        if scenes is not None:
+            missing = sorted(set(scenes) - set(names))
+            if missing:
+                raise FileNotFoundError(f"real pairs: no folder {missing[0]!r} in {root}")
+            names = [n for n in names if n in set(scenes)]
+        samples, self.datasets = [], {}
+        for n in names:
+            d = os.path.join(root, n)
+            if not os.path.isfile(os.path.join(d, "im0.png")):
+                continue  # not a pair folder (a README's assets, say)
+            noc = os.path.join(d, "mask0nocc.png")
+            samples.append(Sample(
+                id=n, left=os.path.join(d, "im0.png"),
+                right=_need_file(os.path.join(d, "im1.png"), f"real pair {n}"),
+                disp=_need_file(os.path.join(d, "disp0GT.pfm"), f"real pair {n}"),
+                noc=noc if os.path.isfile(noc) else None, noc_format="mask"))
+            self.datasets[n] = _meta_dataset(os.path.join(d, "meta.json"))
+        if not samples:
+            raise FileNotFoundError(f"real pairs: no folder in {root} holds an im0.png")
+        super().__init__(samples)
+
+    def load(self, i: int) -> dict:
+        out = super().load(i)
+        out["dataset"] = self.datasets[out["id"]]
+        out["gt_max"] = float(out["disp"][out["valid"]].max()) if out["valid"].any() else 0.0
+        return out
+
+
+def _meta_dataset(path: str) -> str:
+    if not os.path.isfile(path):
+        return "unknown"
+    import json
+
+    try:
+        with open(path) as f:
+            return str(json.load(f).get("dataset", "unknown"))
+    except (OSError, ValueError) as e:
+        raise io.StereoIOError(f"{path}: not a readable JSON file ({e})") from None
 
 
 # --------------------------------------------------------------------- the bundled pair

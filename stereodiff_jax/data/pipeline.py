@@ -5,7 +5,8 @@ Source: any random-access sequence of sample dicts (`datasets.StereoDataset`,
 Operations: a seeded random crop of the config's size taken at the same place in the left
 image, the right image and the disparity (by default the only augmentation, as in GwcNet),
 optionally a photometric jitter of the two views (`photometric_jitter`; ours, off in both
-configs), then fixed-shape batches (drop_remainder). Shuffling is by seed over ONE global
+configs) and the RAFT-Stereo / IGEV augmentations (`Augment`: scale and stretch before the
+crop, per-view colour, blur, noise and occluding patches after it), then fixed-shape batches (drop_remainder). Shuffling is by seed over ONE global
 stream of examples (`GlobalOrderSampler`): with P processes and a per-process batch b,
 global batch t is stream positions [t b P, (t + 1) b P) whatever P is, and each position's
 crop is seeded by the position, so 1 process and P processes train on the same global
@@ -15,9 +16,11 @@ checkpoint, so a resumed run sees exactly the batches an uninterrupted one would
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 from typing import Optional, Sequence
 
+import cv2
 import grain
 import numpy as np
 
@@ -88,6 +91,134 @@ class PhotometricJitter(grain.transforms.RandomMap):
         return photometric_jitter(element, self.strength, rng)
 
 
+def spatial_augment(sample: dict, rng: np.random.Generator, *, scale: tuple = (0.0, 0.0),
+                    stretch: float = 0.0) -> dict:
+    """Resizes the pair by sx = 2^(u + v), sy = 2^u with u ~ U(scale), v ~ U(-stretch,
+    stretch) (RAFT-Stereo's scale and stretch), the disparity multiplied by sx.
+
+    Images are resized bilinearly, disparity and validity with nearest sampling (no mixed
+    values across depth edges); a `noc` mask is dropped (the crop does not keep it)."""
+    u = float(rng.uniform(*scale)) if scale[1] > scale[0] else float(scale[0])
+    v = float(rng.uniform(-stretch, stretch)) if stretch > 0 else 0.0
+    sx, sy = 2.0 ** (u + v), 2.0 ** u
+    H, W = sample["left"].shape[:2]
+    w, h = max(8, int(round(W * sx))), max(8, int(round(H * sy)))
+    if (w, h) == (W, H):
+        return sample
+    out = dict(sample)
+    out.pop("noc", None)
+    for k in ("left", "right"):
+        out[k] = cv2.resize(sample[k], (w, h), interpolation=cv2.INTER_LINEAR)
+    d = cv2.resize(sample["disp"].astype(np.float32), (w, h), interpolation=cv2.INTER_NEAREST)
+    out["disp"] = d * np.float32(w / W)
+    out["valid"] = cv2.resize(sample["valid"].astype(np.uint8), (w, h),
+                              interpolation=cv2.INTER_NEAREST) > 0
+    return out
+
+
+def view_augment(sample: dict, rng: np.random.Generator, *, color: float = 0.0,
+                 noise_blur: float = 0.0, eraser: float = 0.0) -> dict:
+    """What differs between two real cameras, applied per view (RAFT-Stereo / IGEV style).
+
+    color s > 0: per view, brightness x U(1 - 0.4 s, 1 + 0.4 s), contrast about the view's
+      mean x U(1 - 0.4 s, 1 + 0.4 s), saturation x U(1 - s, 1 + 0.4 s), a hue rotation of
+      U(-0.16 s, 0.16 s) turns, gamma 2^U(-0.3 s, 0.3 s); the two views draw their own values
+      (asymmetric), as RAFT-Stereo does with probability 0.2, here always.
+    noise_blur p: per view with probability p a Gaussian blur (sigma U(0.3, 1.5) px), and
+      with probability p Gaussian noise (sigma U(1, 8) grey levels).
+    eraser p: with probability p, 1-2 rectangles (1/16 to 1/4 of the crop's sides) of the
+      right view replaced by its mean colour (RAFT-Stereo's occluding patches).
+    Geometry (disparity, validity) is untouched.
+    """
+    out = dict(sample)
+    for key in ("left", "right"):
+        x = sample[key].astype(np.float32)
+        if color > 0:
+            c = float(color)
+            x = x * np.float32(rng.uniform(1 - 0.4 * c, 1 + 0.4 * c))
+            m = x.mean()
+            x = (x - m) * np.float32(rng.uniform(1 - 0.4 * c, 1 + 0.4 * c)) + m
+            g = x.mean(-1, keepdims=True)
+            x = g + (x - g) * np.float32(rng.uniform(max(1 - c, 0.0), 1 + 0.4 * c))
+            x = _rotate_hue(x, float(rng.uniform(-0.16 * c, 0.16 * c)) * 2 * np.pi)
+            x = 255.0 * np.power(np.clip(x, 0, 255) / 255.0,
+                                 np.float32(2.0 ** rng.uniform(-0.3 * c, 0.3 * c)))
+        if noise_blur > 0:
+            if rng.uniform() < noise_blur:
+                x = cv2.GaussianBlur(x, (0, 0), float(rng.uniform(0.3, 1.5)))
+            if rng.uniform() < noise_blur:
+                x = x + rng.normal(0, rng.uniform(1, 8), x.shape).astype(np.float32)
+        if key == "right" and eraser > 0 and rng.uniform() < eraser:
+            H, W = x.shape[:2]
+            mean = x.reshape(-1, 3).mean(0)
+            for _ in range(int(rng.integers(1, 3))):
+                h = int(rng.uniform(H / 16, H / 4))
+                w = int(rng.uniform(W / 16, W / 4))
+                y0, x0 = int(rng.integers(0, H - h + 1)), int(rng.integers(0, W - w + 1))
+                x[y0:y0 + h, x0:x0 + w] = mean
+        out[key] = np.clip(np.round(x), 0, 255).astype(np.uint8)
+    return out
+
+
+def _rotate_hue(x: np.ndarray, angle: float) -> np.ndarray:
+    """Rotates the colours of x [..., 3] about the grey axis by `angle` radians."""
+    if angle == 0.0:
+        return x
+    k = np.ones(3) / np.sqrt(3.0)
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    R = np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * (K @ K)  # Rodrigues
+    return (x @ R.T.astype(np.float32)).astype(np.float32)
+
+
+@dataclasses.dataclass(frozen=True)
+class Augment:
+    """The training augmentation switches (config.data.aug_*; all zero: crops only)."""
+
+    scale: tuple = (0.0, 0.0)
+    stretch: float = 0.0
+    color: float = 0.0
+    noise_blur: float = 0.0
+    eraser: float = 0.0
+
+    def __post_init__(self):
+        lo, hi = (float(v) for v in self.scale)
+        if not (-2.0 <= lo <= hi <= 2.0):
+            raise ValueError(f"aug_scale {self.scale} must be a log2 range lo <= hi in [-2, 2]")
+        if not 0.0 <= float(self.stretch) <= 1.0:
+            raise ValueError(f"aug_stretch {self.stretch} must be in [0, 1] (log2 units)")
+        if float(self.color) < 0:
+            raise ValueError(f"aug_color {self.color} must be >= 0")
+        for name in ("noise_blur", "eraser"):
+            if not 0.0 <= float(getattr(self, name)) <= 1.0:
+                raise ValueError(f"aug_{name} = {getattr(self, name)} is a probability in [0, 1]")
+
+    @property
+    def spatial(self) -> bool:
+        return tuple(self.scale) != (0.0, 0.0) or self.stretch > 0
+
+    @property
+    def views(self) -> bool:
+        return self.color > 0 or self.noise_blur > 0 or self.eraser > 0
+
+
+class SpatialAugment(grain.transforms.RandomMap):
+    def __init__(self, aug: Augment):
+        self.aug = aug
+
+    def random_map(self, element: dict, rng: np.random.Generator) -> dict:
+        return spatial_augment(element, rng, scale=tuple(self.aug.scale),
+                               stretch=float(self.aug.stretch))
+
+
+class ViewAugment(grain.transforms.RandomMap):
+    def __init__(self, aug: Augment):
+        self.aug = aug
+
+    def random_map(self, element: dict, rng: np.random.Generator) -> dict:
+        return view_augment(element, rng, color=float(self.aug.color),
+                            noise_blur=float(self.aug.noise_blur), eraser=float(self.aug.eraser))
+
+
 class GlobalOrderSampler:
     """A shuffled, repeating stream of record keys that does not depend on the process count.
 
@@ -139,10 +270,12 @@ def make_train_loader(
     shard_by_process: bool = True,
     shard: Optional[grain.sharding.ShardOptions] = None,
     photometric: float = 0.0,
+    augment: Optional["Augment"] = None,
 ) -> grain.DataLoader:
     """A shuffled, cropped, batched loader over `source` (per-process batch `batch_size`).
 
     photometric: strength of `photometric_jitter` after the crop (0: none).
+    augment: `Augment` switches: the spatial part before the crop, the per-view part after.
 
     shard: this loader's part of the global stream; by default this JAX process's
     (`ShardByJaxProcess`), or none with `shard_by_process=False`.
@@ -157,8 +290,10 @@ def make_train_loader(
     return grain.DataLoader(
         data_source=source,
         sampler=sampler,
-        operations=[RandomCrop(crop)]
+        operations=([SpatialAugment(augment)] if augment is not None and augment.spatial else [])
+        + [RandomCrop(crop)]
         + ([PhotometricJitter(photometric)] if float(photometric) > 0 else [])
+        + ([ViewAugment(augment)] if augment is not None and augment.views else [])
         + [grain.transforms.Batch(int(batch_size), drop_remainder=True)],
         worker_count=int(worker_count),
     )

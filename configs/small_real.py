@@ -1,0 +1,48 @@
+"""The real-image recipe: the shipped small model trained on natural image statistics.
+
+Starts from the shipped weights (weights/small_synthetic, configs/small.py's architecture)
+and trains every part on scenes textured with photographs (`stereodiff_jax.data.natural`:
+half FlyingThings-like "objects" scenes, half Watson et al.'s single-image stereo), with
+the RAFT-Stereo / IGEV augmentations (scale and stretch, per-view colour, blur, noise,
+occluding patches). Each scene draws its own largest disparity in 0.2-0.95 D, so both
+Middlebury 2001's 14-28 px and KITTI's full range (after the evaluation's rescaling to
+0.94 D) are in the training distribution.
+
+A budget of hours on 2 CPU cores (8,000 steps, ~2.8 s each), meant to run in pieces: the
+learning-curve script resumes the run and the curve, and scores the real set at intervals.
+
+    python benchmarks/learning_curve.py --config configs/small_real.py --minutes 70 \\
+        --eval_every_minutes 15 --workdir runs/real --out benchmarks/results/learning_curve_real
+"""
+
+from configs import small
+
+
+def get_config():
+    c = small.get_config()
+    c.name = "small_real"
+    t = c.train
+    t.init_from = "weights/small_synthetic"
+    t.init_fresh = ()
+    t.trainable = "all"
+    t.learning_rate = 5e-4  # a fine-tune of trained weights: half the from-scratch peak
+    t.num_steps = 8000
+    t.steps_per_epoch = 8000
+    t.warmup_steps = 50
+    t.ema_decay = 0.998
+    t.checkpoint_every_steps = 50
+    da = c.data
+    da.train = "natural"
+    da.val = "natural"
+    da.natural_family = "objects"
+    da.natural_mix = 0.5
+    da.natural_size = 100000
+    da.natural_max_disp_range = (0.2, 0.95)
+    # rendered larger than the crop so that downscaling by the augmentation keeps a full crop
+    da.synthetic_hw = (192, 384)
+    da.aug_scale = (-0.3, 0.3)
+    da.aug_stretch = 0.1
+    da.aug_color = 0.5
+    da.aug_noise_blur = 0.3
+    da.aug_eraser = 0.3
+    return c

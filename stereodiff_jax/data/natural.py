@@ -1,0 +1,386 @@
+"""Stereo pairs with natural image statistics and exact disparity, from bundled photographs.
+
+Two scene families, both rendered by one exact layered renderer (`render_layers`):
+
+- "objects" (FlyingThings3D-like): a background surface and tens of foreground objects
+  (ellipses, polygons, boxes, thin bars and rings), each a planar or curved disparity
+  surface textured with its own crop of a photograph (random scale, rotation, flip and
+  colour). Objects overlap in depth and occlude each other consistently.
+- "single_image" (after Watson et al., ECCV 2020, "Learning Stereo from Single Images"):
+  ONE photograph is the left view; a random layered disparity map (the same layers) says
+  how far each part of it moves; the right view shows the photograph warped by that map,
+  and what the left view hides but the right view sees (disocclusions) is filled from
+  another photograph.
+
+The photographs are the ones scikit-image and matplotlib install (`PHOTOS`): never the
+Middlebury Motorcycle pair scikit-image also ships, nor anything of the evaluation sets.
+
+Rendering is exact by construction. Every layer k is a surface x -> d_k(x, y) on the left
+view's canvas (the frame widened by D on the right, so the right view's content exists),
+with |d d_k / dx| <= 0.5. The left view shows, at each pixel, the layer with the largest
+disparity among those covering it (the nearest surface). The right pixel (x_r, y) sees layer
+k at the left coordinate x_l solving x_l - d_k(x_l, y) = x_r (a contraction, solved by
+fixed-point iteration to < 1e-4 px), and shows the nearest layer among those whose mask
+holds x_l. So right(x - d(x)) = left(x) wherever the left pixel is visible in both views
+(`noc`), up to the texture's bilinear interpolation.
+
+Everything is a pure function of (seed, index).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import os
+from typing import Optional
+
+import cv2
+import numpy as np
+
+# (package, file) of every photograph used: natural scenes, objects, textures, micrographs
+# (not skimage's colour wheel, motion-blurred clock or near-uniform fundus photograph).
+PHOTOS = (
+    ("skimage", "astronaut.png"), ("skimage", "brick.png"), ("skimage", "camera.png"),
+    ("skimage", "cell.png"), ("skimage", "chelsea.png"), ("skimage", "coffee.png"),
+    ("skimage", "coins.png"), ("skimage", "grass.png"),
+    ("skimage", "gravel.png"), ("skimage", "hubble_deep_field.jpg"), ("skimage", "ihc.png"),
+    ("skimage", "moon.png"), ("skimage", "page.png"), ("skimage", "retina.jpg"),
+    ("skimage", "rocket.jpg"), ("skimage", "text.png"),
+    ("matplotlib", "grace_hopper.jpg"), ("matplotlib", "Minduka_Present_Blue_Pack.png"),
+)
+FAMILIES = ("objects", "single_image")
+
+
+def _photo_path(package: str, name: str) -> str:
+    if package == "skimage":
+        import skimage.data
+
+        return os.path.join(os.path.dirname(skimage.data.__file__), name)
+    import matplotlib
+
+    return os.path.join(matplotlib.get_data_path(), "sample_data", name)
+
+
+@functools.lru_cache(maxsize=1)
+def photo_bank() -> tuple:
+    """The bundled photographs as float32 RGB [h, w, 3] in [0, 255] (grey ones expanded),
+    each at most 512 px on its longer side. Loaded once per process."""
+    out = []
+    for package, name in PHOTOS:
+        path = _photo_path(package, name)
+        img = cv2.imread(path, cv2.IMREAD_COLOR)
+        if img is None:
+            raise FileNotFoundError(f"bundled photograph {path} ({package}) is missing or "
+                                    "unreadable: reinstall the package")
+        img = img[..., ::-1].astype(np.float32)
+        f = 512.0 / max(img.shape[:2])
+        if f < 1:
+            img = cv2.resize(img, None, fx=f, fy=f, interpolation=cv2.INTER_AREA)
+        out.append(np.ascontiguousarray(img))
+    return tuple(out)
+
+
+def photo_texture(rng: np.random.Generator, h: int, w: int, *,
+                  low_contrast: float = 0.0) -> np.ndarray:
+    """A random view of a random photograph: float32 [h, w, 3] in [0, 255].
+
+    Scale 2^U(-1, 0.7) source pixels per texture pixel, rotation U(-45, 45) degrees half of the time,
+    random flips, a random crop position (reflected at the photograph's borders), then
+    colour: channel permutation, per-channel gains U(0.6, 1.4), saturation U(0.3, 1.3),
+    a tint for grey photographs, and with probability `low_contrast` contrast x
+    U_log(0.05, 0.3) (weak texture)."""
+    bank = photo_bank()
+    src = bank[int(rng.integers(len(bank)))]
+    sh, sw = src.shape[:2]
+    scale = float(2.0 ** rng.uniform(-1.0, 0.7))  # source px per output px
+    angle = float(np.radians(rng.uniform(-45, 45))) if rng.uniform() < 0.5 else 0.0
+    flip = -1.0 if rng.uniform() < 0.5 else 1.0
+    cx, cy = rng.uniform(0, sw), rng.uniform(0, sh)
+    # output (u, v) -> source (x, y) = scale R(angle) diag(flip, 1) (u - w/2, v - h/2) + (cx, cy)
+    ca, sa = np.cos(angle) * scale, np.sin(angle) * scale
+    A = np.array([[ca * flip, -sa], [sa * flip, ca]])
+    t = np.array([cx, cy]) - A @ np.array([w / 2.0, h / 2.0])
+    M = np.concatenate([A, t[:, None]], 1)
+    tex = cv2.warpAffine(src, M, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                         borderMode=cv2.BORDER_REFLECT_101)
+    tex = tex[..., rng.permutation(3)]
+    grey = tex.mean(-1, keepdims=True)
+    if float(np.abs(tex - grey).mean()) < 2.0:  # a grey photograph: tint it
+        tex = grey * rng.uniform(0.5, 1.2, 3).astype(np.float32)
+    else:
+        sat = np.float32(rng.uniform(0.3, 1.3))
+        tex = grey + sat * (tex - grey)
+    tex = tex * rng.uniform(0.6, 1.4, 3).astype(np.float32)
+    if low_contrast and rng.uniform() < low_contrast:
+        mean = tex.mean(axis=(0, 1), keepdims=True)
+        tex = mean + np.float32(np.exp(rng.uniform(np.log(0.05), np.log(0.3)))) * (tex - mean)
+    return np.clip(tex, 0, 255).astype(np.float32)
+
+
+@dataclasses.dataclass
+class Layer:
+    """One surface: a mask on the canvas [H, Wc] (bool), its disparity
+    d(x, y) = d0 + b (x - cx) + c (y - cy) + q ((x - cx)^2 / r^2 + (y - cy)^2 / r^2)
+    and a texture on the canvas [H, Wc, 3] (float32)."""
+
+    mask: np.ndarray
+    d0: float
+    x0: float = -np.inf  # the mask's column range: d is held constant in x outside it, so
+    x1: float = np.inf   # the right view's fixed-point iteration stays a contraction
+    b: float = 0.0
+    c: float = 0.0
+    q: float = 0.0
+    cx: float = 0.0
+    cy: float = 0.0
+    r: float = 1.0
+    texture: Optional[np.ndarray] = None
+
+    def disparity(self, x, y):
+        dx, dy = np.clip(x, self.x0, self.x1) - self.cx, y - self.cy
+        return (self.d0 + self.b * dx + self.c * dy
+                + self.q * (dx * dx + dy * dy) / (self.r * self.r))
+
+
+def render_layers(layers, height: int, width: int, *, iterations: int = 24):
+    """The exact two-view rendering of `layers` (see the module docstring).
+
+    Returns dict(left float32 [H, W, 3], right float32 [H, W, 3], disp float32 [H, W],
+    noc bool [H, W]: left pixels visible in the right view, inside its frame).
+    """
+    H, W = height, width
+    Wc = layers[0].mask.shape[1]
+    ys, xs = np.mgrid[0:H, 0:Wc].astype(np.float32)
+    # left view: the nearest covering layer
+    best_l = np.full((H, Wc), -np.inf, np.float32)
+    id_l = np.full((H, Wc), -1, np.int32)
+    for k, lay in enumerate(layers):
+        d = lay.disparity(xs, ys).astype(np.float32)
+        take = lay.mask & (d > best_l)
+        best_l[take], id_l[take] = d[take], k
+    # right view: per layer, the left coordinate it shows at each right pixel
+    xr, yr = xs[:, :W], ys[:, :W]
+    best_r = np.full((H, W), -np.inf, np.float32)
+    id_r = np.full((H, W), -1, np.int32)
+    xl_r = np.zeros((H, W), np.float32)
+    for k, lay in enumerate(layers):
+        rows = np.nonzero(lay.mask.any(1))[0]
+        if len(rows) == 0:
+            continue
+        y0, y1 = rows[0], rows[-1] + 1
+        xl = xr[y0:y1] + np.float32(lay.d0)
+        for _ in range(iterations):
+            xl = xr[y0:y1] + lay.disparity(xl, yr[y0:y1])
+        xl = xl.astype(np.float32)
+        xi = np.round(xl).astype(np.int64)
+        inside = (xi >= 0) & (xi < Wc)
+        hit = np.zeros_like(inside)
+        rr = np.broadcast_to(np.arange(y0, y1)[:, None], xi.shape)
+        hit[inside] = lay.mask[rr[inside], xi[inside]]
+        d = (xl - xr[y0:y1])
+        cur = best_r[y0:y1]
+        take = hit & (d > cur)
+        cur[take] = d[take]
+        id_r[y0:y1][take] = k
+        xl_r[y0:y1][take] = xl[take]
+    left = np.zeros((H, W, 3), np.float32)
+    right = np.zeros((H, W, 3), np.float32)
+    for k, lay in enumerate(layers):
+        ml = id_l[:, :W] == k
+        left[ml] = lay.texture[:, :W][ml]
+        mr = id_r == k
+        if mr.any():
+            samp = cv2.remap(lay.texture, xl_r, yr, cv2.INTER_LINEAR,
+                             borderMode=cv2.BORDER_REFLECT_101)
+            right[mr] = samp[mr]
+    disp = best_l[:, :W]
+    # visibility: the right pixel x - d shows the same layer at the same left point
+    xt = np.round(xs[:, :W] - disp).astype(np.int64)
+    ok = (xt >= 0) & (xt < W)
+    xt = np.clip(xt, 0, W - 1)
+    rows = np.arange(H)[:, None]
+    noc = ok & (id_r[rows, xt] == id_l[:, :W]) & (np.abs(xl_r[rows, xt] - xs[:, :W]) < 1.0)
+    return {"left": left, "right": right, "disp": disp.astype(np.float32), "noc": noc,
+            "layer_left": id_l[:, :W]}
+
+
+def _shape_mask(rng: np.random.Generator, H: int, Wc: int, W: int, size: float) -> np.ndarray:
+    """A random shape on the canvas; `size` its radius in px. One of ellipse, rotated box,
+    polygon (4-9 vertices, star-like), thin bar (1-4 px wide) and ring."""
+    mask = np.zeros((H, Wc), np.uint8)
+    cx, cy = rng.uniform(-0.1, 1.1) * W, rng.uniform(-0.1, 1.1) * H
+    rx, ry = size * rng.uniform(0.5, 1.5), size * rng.uniform(0.5, 1.5)
+    kind = rng.choice(5, p=(0.25, 0.2, 0.25, 0.2, 0.1))
+    ang = float(rng.uniform(0, 180))
+    c = (int(cx), int(cy))
+    if kind == 0:
+        cv2.ellipse(mask, c, (max(int(rx), 1), max(int(ry), 1)), ang, 0, 360, 1, -1)
+    elif kind == 1:
+        box = cv2.boxPoints(((cx, cy), (2 * rx, 2 * ry), ang))
+        cv2.fillPoly(mask, [box.astype(np.int32)], 1)
+    elif kind == 2:
+        n = int(rng.integers(4, 10))
+        t = np.sort(rng.uniform(0, 2 * np.pi, n))
+        rad = rng.uniform(0.4, 1.0, n)
+        pts = np.stack([cx + rx * rad * np.cos(t), cy + ry * rad * np.sin(t)], 1)
+        cv2.fillPoly(mask, [pts.astype(np.int32)], 1)
+    elif kind == 3:  # a thin structure: a bar or pole
+        length = size * rng.uniform(2, 5)
+        th = int(rng.integers(1, 5))
+        dx, dy = np.cos(np.radians(ang)) * length, np.sin(np.radians(ang)) * length
+        cv2.line(mask, (int(cx - dx), int(cy - dy)), (int(cx + dx), int(cy + dy)), 1, th)
+    else:
+        th = int(max(2, rng.uniform(0.1, 0.4) * min(rx, ry)))
+        cv2.ellipse(mask, c, (max(int(rx), 2), max(int(ry), 2)), ang, 0, 360, 1, th)
+    return mask.astype(bool)
+
+
+def _surface(rng: np.random.Generator, mask: np.ndarray, d0: float, lo: float, hi: float,
+             curved: float) -> dict:
+    """Slope and curvature for a layer centred on its mask, kept inside [lo, hi] on the mask
+    and with |d d / dx| <= 0.5 there."""
+    yy, xx = np.nonzero(mask)
+    cx, cy = 0.5 * (xx.min() + xx.max()), 0.5 * (yy.min() + yy.max())
+    r = max(0.5 * (xx.max() - xx.min()), 0.5 * (yy.max() - yy.min()), 2.0)
+    span = hi - lo
+    b = rng.uniform(-1, 1) * 0.3 * span / r
+    c = rng.uniform(-1, 1) * 0.3 * span / r
+    q = rng.uniform(-1, 1) * 0.25 * span if rng.uniform() < curved else 0.0
+    lay = Layer(mask=mask, d0=d0, b=b, c=c, q=q, cx=cx, cy=cy, r=r)
+    dev = lay.disparity(xx.astype(np.float64), yy.astype(np.float64)) - d0
+    room = min(d0 - lo, hi - d0)
+    dx_max = abs(b) + 2 * abs(q) * float(np.abs(xx - cx).max()) / (r * r)
+    s = min(1.0, room / max(float(np.abs(dev).max()), 1e-6), 0.5 / max(dx_max, 1e-6))
+    return dict(b=b * s, c=c * s, q=q * s, cx=cx, cy=cy, r=r, x0=float(xx.min()),
+                x1=float(xx.max()))
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneSettings:
+    """What a natural scene holds.
+
+    Attributes:
+      family: "objects" (each layer its own photograph) or "single_image" (one photograph
+        seen through the layers, disocclusions from another).
+      num_objects: (min, max) foreground objects per scene.
+      max_disp_range: the scene's largest disparity as (min, max) fractions of D; each
+        scene draws its own, so small-range scenes (Middlebury 2001, ETH3D) appear too.
+      curved: probability that a surface (background or object) is curved.
+      low_contrast: probability that an object's texture is weak.
+      noise: sensor noise sigma in grey levels, drawn per view from U(0, noise).
+    """
+
+    family: str = "objects"
+    num_objects: tuple = (8, 40)
+    max_disp_range: tuple = (0.3, 0.95)
+    curved: float = 0.4
+    low_contrast: float = 0.15
+    noise: float = 3.0
+
+    def __post_init__(self):
+        if self.family not in FAMILIES:
+            raise ValueError(f"natural scene family {self.family!r} is not one of {FAMILIES}")
+        lo, hi = (float(v) for v in self.max_disp_range)
+        if not 0 < lo <= hi <= 1:
+            raise ValueError(f"max_disp_range {self.max_disp_range} must satisfy "
+                             "0 < min <= max <= 1 (fractions of D)")
+        a, b = (int(v) for v in self.num_objects)
+        if not 0 <= a <= b:
+            raise ValueError(f"num_objects {self.num_objects} must satisfy 0 <= min <= max")
+        for name in ("curved", "low_contrast"):
+            if not 0.0 <= float(getattr(self, name)) <= 1.0:
+                raise ValueError(f"{name} = {getattr(self, name)} is a probability in [0, 1]")
+
+
+def scene_layers(rng: np.random.Generator, H: int, W: int, max_disp: float,
+                 settings: SceneSettings) -> list:
+    """The layers of one scene (textures included)."""
+    margin = int(np.ceil(max_disp)) + 2
+    Wc = W + margin
+    top = float(rng.uniform(*settings.max_disp_range)) * max_disp
+    bottom = float(rng.uniform(0.0, 0.4)) * top
+    lo_bg, hi_bg = max(bottom, 0.5), max(bottom + 0.35 * (top - bottom), 1.0)
+    full = np.ones((H, Wc), bool)
+    bg = Layer(mask=full, d0=float(rng.uniform(lo_bg, hi_bg)))
+    bg.__dict__.update(_surface(rng, full[:, :W], bg.d0, lo_bg, hi_bg, settings.curved))
+    layers = [bg]
+    n = int(rng.integers(settings.num_objects[0], settings.num_objects[1] + 1))
+    for _ in range(n):
+        size = float(np.exp(rng.uniform(np.log(0.03), np.log(0.3)))) * min(H, W) * 1.5
+        mask = _shape_mask(rng, H, Wc, W, size)
+        if not mask[:, :W].any():
+            continue
+        lo = float(rng.uniform(lo_bg, top))
+        d0 = float(rng.uniform(lo, top))
+        lay = Layer(mask=mask, d0=d0)
+        lay.__dict__.update(_surface(rng, mask, d0, max(lo * 0.9, 0.5), top, settings.curved))
+        layers.append(lay)
+    if settings.family == "objects":
+        for k, lay in enumerate(layers):
+            lay.texture = photo_texture(rng, H, Wc,
+                                        low_contrast=settings.low_contrast if k else 0.0)
+    else:
+        photo = photo_texture(rng, H, Wc)
+        # which layer the left view shows on the canvas: there a layer wears the photograph;
+        # where it is hidden in the left view it wears another one (what disocclusions show)
+        ys, xs = np.mgrid[0:H, 0:Wc].astype(np.float32)
+        best = np.full((H, Wc), -np.inf, np.float32)
+        top_id = np.full((H, Wc), -1, np.int32)
+        for k, lay in enumerate(layers):
+            d = lay.disparity(xs, ys)
+            take = lay.mask & (d > best)
+            best[take], top_id[take] = d[take], k
+        fill = photo_texture(rng, H, Wc)
+        for k, lay in enumerate(layers):
+            lay.texture = np.where((top_id == k)[..., None], photo, fill)
+    return layers
+
+
+def render_natural(seed: int, height: int, width: int, max_disp: float,
+                   settings: SceneSettings = SceneSettings()) -> dict:
+    """One natural scene: dict(left, right uint8 [H, W, 3], disp float32 [H, W], valid (all
+    True), noc bool [H, W])."""
+    rng = np.random.default_rng([seed, 31])
+    layers = scene_layers(rng, height, width, float(max_disp), settings)
+    out = render_layers(layers, height, width)
+    views = []
+    for key in ("left", "right"):
+        sigma = float(rng.uniform(0, settings.noise)) if settings.noise > 0 else 0.0
+        v = out[key] + (rng.normal(0, sigma, out[key].shape).astype(np.float32) if sigma else 0)
+        views.append(np.clip(np.round(v), 0, 255).astype(np.uint8))
+    return {"left": views[0], "right": views[1], "disp": out["disp"],
+            "valid": np.ones((height, width), bool), "noc": out["noc"]}
+
+
+@dataclasses.dataclass(frozen=True)
+class NaturalStereo:
+    """A deterministic, indexable dataset of natural scenes (a grain/any-sequence source).
+
+    Attributes:
+      size: number of pairs; height, width: the frame; max_disp: the model's D.
+      seed: pair i uses the seed [seed, i].
+      settings: the scene family and its ranges (`SceneSettings`).
+      mix: fraction of pairs from the other family (0: all `settings.family`).
+    """
+
+    size: int = 1000
+    height: int = 160
+    width: int = 320
+    max_disp: float = 64.0
+    seed: int = 0
+    settings: SceneSettings = SceneSettings()
+    mix: float = 0.0
+
+    def __len__(self) -> int:
+        return self.size
+
+    def __getitem__(self, i: int) -> dict:
+        if not 0 <= int(i) < self.size:
+            raise IndexError(f"natural pair {i} outside [0, {self.size})")
+        settings = self.settings
+        if self.mix and np.random.default_rng([self.seed, int(i), 5]).uniform() < self.mix:
+            other = FAMILIES[1 - FAMILIES.index(settings.family)]
+            settings = dataclasses.replace(settings, family=other)
+        s = render_natural(self.seed * 1_000_003 + int(i), self.height, self.width,
+                           self.max_disp, settings)
+        s["id"] = f"natural_{settings.family}_{self.seed}_{int(i):06d}"
+        return s
