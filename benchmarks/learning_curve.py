@@ -164,7 +164,9 @@ def main(argv=None) -> dict:
         if clock["t"] is not None:
             clock["train_s"] += now - clock["t"]
         if step % ckpt_every == 0:
+            # saved with the checkpoint: a run killed later resumes at this step's clock
             curve["clock"][str(step)] = clock["train_s"]
+            save()
         stop = clock["train_s"] >= budget_s or step >= int(config.train.num_steps)
         if stop:
             curve["clock"][str(step)] = clock["train_s"]

@@ -15,11 +15,11 @@ learning-curve script resumes the run and the curve, and scores the real set at 
         --eval_every_minutes 15 --workdir runs/real --out benchmarks/results/learning_curve_real
 """
 
-from configs import small
+from configs import small_natural
 
 
 def get_config():
-    c = small.get_config()
+    c = small_natural.get_config()  # the natural data and augmentations
     c.name = "small_real"
     t = c.train
     t.init_from = "weights/small_synthetic"
@@ -31,18 +31,5 @@ def get_config():
     t.warmup_steps = 50
     t.ema_decay = 0.998
     t.checkpoint_every_steps = 50
-    da = c.data
-    da.train = "natural"
-    da.val = "natural"
-    da.natural_family = "objects"
-    da.natural_mix = 0.5
-    da.natural_size = 100000
-    da.natural_max_disp_range = (0.2, 0.95)
-    # rendered larger than the crop so that downscaling by the augmentation keeps a full crop
-    da.synthetic_hw = (192, 384)
-    da.aug_scale = (-0.3, 0.3)
-    da.aug_stretch = 0.1
-    da.aug_color = 0.5
-    da.aug_noise_blur = 0.3
-    da.aug_eraser = 0.3
+    c.data.natural_size = 100000
     return c

@@ -3,8 +3,9 @@
 1. Trains `configs/small.py` on the procedural synthetic dataset for the config's step
    budget (sized to about 15 minutes on 2 CPU cores), checkpointing to runs/demo/checkpoints.
    Running the demo again resumes (or, when finished, skips) the training.
-2. Evaluates the final model on held-out synthetic pairs (another seed) and on the bundled
-   real Middlebury 2014 Motorcycle pair, next to OpenCV SGBM, with the paper's metrics.
+2. Evaluates the final model on held-out synthetic pairs (another seed), on the bundled
+   real Middlebury 2014 Motorcycle pair and, when ../shared/data/real exists, on the real
+   evaluation set (rescaling protocol, means over pairs), next to OpenCV SGBM.
 3. Writes runs/demo/report.md, runs/demo/report.json (dataset -> initial / refined / sgbm /
    guided, the refinement's guided-upsampling cue alone with model.cond_dini_guided ->
    metric names of `metrics.disparity_errors`, pooled over all valid pixels; the
@@ -30,6 +31,8 @@ def main(argv=None) -> dict:
                     help="override train.refine_stage_steps (0: one joint stage)")
     ap.add_argument("--eval_pairs", type=int, default=8, help="held-out synthetic pairs")
     ap.add_argument("--steps", type=int, default=None, help="reverse diffusion steps")
+    ap.add_argument("--no_real", action="store_true",
+                    help="skip the real evaluation set (../shared/data/real) even if present")
     args = ap.parse_args(argv)
 
     import jax
@@ -75,6 +78,14 @@ def main(argv=None) -> dict:
             variables, config, BundledMiddlebury(), name="middlebury_motorcycle",
             num_steps=args.steps, out_dir=figs, num_figures=1),
     }
+    from stereodiff_jax.heldout import REAL_ROOT
+
+    if os.path.isdir(REAL_ROOT) and not args.no_real:  # the real evaluation set, when present
+        from stereodiff_jax.data.datasets import RealPairs
+
+        reports["real"] = evaluation.evaluate_source(
+            variables, config, RealPairs(REAL_ROOT), name="real", num_steps=args.steps,
+            out_dir=figs, num_figures=2, rescale=True)
     steps_cmp = {}  # the sampler matters: 1 vs 4 reverse steps on the same pairs
     for k in (1, 4):
         r = evaluation.evaluate_source(variables, config, held_out, name="synthetic",
@@ -83,6 +94,8 @@ def main(argv=None) -> dict:
     diag = diagnostics.diagnose(variables, config, held_out, max_pairs=4, num_steps=args.steps)
     eval_s = time.perf_counter() - t1
     full = {name: dict(evaluation.headline(r), details=r) for name, r in reports.items()}
+    if "real" in full:
+        full["real"]["means_over_pairs"] = evaluation.real_summary(reports["real"])
     full["synthetic_heldout"]["refined_epe_by_steps"] = steps_cmp
     full["synthetic_heldout"]["diagnostics"] = diag
     n2 = int(config.train.get("refine_stage_steps", 0))
@@ -104,7 +117,8 @@ def main(argv=None) -> dict:
           f"Training took {train_s:.0f} s in this call, evaluation {eval_s:.0f} s "
           f"({full['run']['device']}).", ""]
     for name, r in reports.items():
-        md.append(evaluation.format_tables(name, r))
+        md.append(evaluation.format_real(name, r) if name == "real"
+                  else evaluation.format_tables(name, r))
     md += ["Refined EPE on the held-out synthetic pairs by reverse steps: "
            + ", ".join(f"{k} step(s) {v:.3f} px" for k, v in steps_cmp.items()), "",
            diagnostics.format_diagnostics("synthetic held-out", diag)]

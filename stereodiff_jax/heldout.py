@@ -18,8 +18,7 @@ import os
 from typing import Optional
 
 REAL_ROOT = os.environ.get("STEREODIFF_REAL_ROOT") or os.path.join(
-    os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))),
-    "..", "shared", "data", "real")
+    os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "..", "shared", "data", "real")
 RESCALED = ("real",)  # sources scored with the rescaling protocol, as means over pairs
 
 METRICS = ("epe", "bad_3px")

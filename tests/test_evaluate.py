@@ -132,6 +132,16 @@ def test_uncertainty_outputs_in_dataset_and_own_pair_modes(tmp_path):
     sd = io.read_pfm(tmp_path / "own" / "uncertainty.pfm")
     assert sd.shape == (64, 128) and np.isfinite(sd).all() and (sd >= 0).all()
     assert io.read_image(tmp_path / "own" / "uncertainty_color.png").shape == (64, 128, 3)
+    # the other maps: abs(refined - initial) is what the two disparity files differ by
+    own = ["--config", SMOKE, "--left", str(tmp_path / "l.png"), "--right",
+           str(tmp_path / "r.png"), "--steps", "1", "--out", str(tmp_path / "own2")]
+    evaluate.main(own + ["--uncertainty", "2", "--uncertainty_map", "refinement"])
+    diff = np.abs(io.read_pfm(tmp_path / "own2" / "disparity.pfm")
+                  - io.read_pfm(tmp_path / "own2" / "initial.pfm"))
+    np.testing.assert_allclose(io.read_pfm(tmp_path / "own2" / "uncertainty.pfm"), diff,
+                               atol=1e-5)
+    with pytest.raises(SystemExit, match="K >= 2"):
+        evaluate.main(own + ["--uncertainty", "1", "--uncertainty_map", "spread"])
 
 
 def test_real_set_mode_rescales_and_reports_means_over_pairs(tmp_path):

@@ -219,3 +219,18 @@ def test_real_summary_means_over_pairs_and_sgbm_wins():
     assert s["MB"]["refined"]["all"]["epe"] == pytest.approx(2.0)
     assert s["all"]["beats_sgbm"]["refined"] == 2 and s["MB"]["beats_sgbm"]["refined"] == 1
     assert "noc" not in s["all"]["refined"]
+
+
+def test_the_real_set_is_found_beside_the_repository(monkeypatch):
+    import os
+
+    from stereodiff_jax import heldout
+
+    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    if not os.environ.get("STEREODIFF_REAL_ROOT"):
+        assert os.path.normpath(heldout.REAL_ROOT) == os.path.normpath(
+            os.path.join(repo, "..", "shared", "data", "real"))
+    monkeypatch.setattr(heldout, "REAL_ROOT", os.path.join(repo, "no_such_folder"))
+    from configs import smoke
+
+    assert "real" not in heldout.held_out_sources(smoke.get_config(), 2, with_real=True)

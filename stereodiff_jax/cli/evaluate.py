@@ -44,6 +44,11 @@ def _positive_int(text: str) -> int:
     return v
 
 
+# --uncertainty_map -> evaluation.uncertainty_maps' names
+UNCERTAINTY_MAPS = {"spread": "seed spread", "confidence": "1 - confidence",
+                    "refinement": "abs(refined - initial)"}
+
+
 def _parse(argv):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint", help="checkpoint folder (a run's checkpoints/ or workdir)")
@@ -69,7 +74,10 @@ def _parse(argv):
                     help="run K samplers per pair (one stereo pass): the refined map is their "
                          "mean; dataset mode adds AUSE / sparsification of the seed spread, "
                          "1 - confidence and abs(refined - initial); own-pair mode writes "
-                         "uncertainty.pfm (the spread, px) and uncertainty_color.png")
+                         "uncertainty.pfm (--uncertainty_map) and uncertainty_color.png")
+    ap.add_argument("--uncertainty_map", choices=sorted(UNCERTAINTY_MAPS), default="spread",
+                    help="what own-pair mode writes as uncertainty.pfm: the seed spread (px), "
+                         "1 - confidence, or abs(refined - initial) (px)")
     ap.add_argument("--out", default="runs/eval")
     return ap.parse_args(argv)
 
@@ -143,14 +151,20 @@ def own_pair(args, variables, config):
                              num_samples=args.uncertainty or 1)
     os.makedirs(args.out, exist_ok=True)
     if args.uncertainty:
-        sd = pred.samples_std
+        from stereodiff_jax.evaluation import uncertainty_maps
+
+        name = UNCERTAINTY_MAPS[args.uncertainty_map]
+        if name == "seed spread" and args.uncertainty < 2:
+            raise SystemExit("--uncertainty_map spread needs --uncertainty K with K >= 2 "
+                             "(the spread of one sample is zero)")
+        sd = uncertainty_maps(pred)[name]
         io.write_pfm(os.path.join(args.out, "uncertainty.pfm"), sd)
         top = float(np.percentile(sd, 99)) if sd.size else 1.0
         io.write_image(os.path.join(args.out, "uncertainty_color.png"),
                        viz.disparity_to_color(sd, max(top, 1e-3)))
-        print(f"wrote {args.out}/uncertainty.pfm, uncertainty_color.png (spread of "
-              f"{args.uncertainty} samples: median {np.median(sd):.3f} px, 99th percentile "
-              f"{top:.3f} px)")
+        print(f"wrote {args.out}/uncertainty.pfm, uncertainty_color.png ({name} over "
+              f"{args.uncertainty} sample(s): median {np.median(sd):.3f}, 99th percentile "
+              f"{top:.3f})")
     io.write_pfm(os.path.join(args.out, "disparity.pfm"), pred.refined)
     io.write_pfm(os.path.join(args.out, "initial.pfm"), pred.initial)
     io.write_kitti_disparity(os.path.join(args.out, "disparity.png"),

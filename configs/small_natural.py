@@ -1,0 +1,31 @@
+"""The demo recipe on natural image statistics (`make demo`): configs/small.py's model, step
+budget and schedule, trained from scratch on photo-textured scenes instead of the
+procedural noise textures.
+
+Half FlyingThings-like "objects" scenes, half single-image stereo (stereodiff_jax.data.natural),
+each scene's largest disparity in 0.2-0.95 D, with the RAFT-Stereo / IGEV augmentations;
+the same data as configs/small_real.py, which fine-tunes the shipped weights for hours.
+
+    python -m stereodiff_jax.demo --config configs/small_natural.py --out runs/demo
+"""
+
+from configs import small
+
+
+def get_config():
+    c = small.get_config()
+    c.name = "small_natural"
+    da = c.data
+    da.train = "natural"
+    da.val = "natural"
+    da.natural_family = "objects"
+    da.natural_mix = 0.5
+    da.natural_size = 40000
+    da.natural_max_disp_range = (0.2, 0.95)
+    da.synthetic_hw = (192, 384)  # larger than the crop, so a downscaled scene still fills it
+    da.aug_scale = (-0.3, 0.3)
+    da.aug_stretch = 0.1
+    da.aug_color = 0.5
+    da.aug_noise_blur = 0.3
+    da.aug_eraser = 0.3
+    return c
