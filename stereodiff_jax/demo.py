@@ -1,7 +1,8 @@
 """The main job on the embedded default (`make demo`): train, evaluate, report.
 
-1. Trains `configs/small.py` on the procedural synthetic dataset for the config's step
-   budget (sized to about 15 minutes on 2 CPU cores), checkpointing to runs/demo/checkpoints.
+1. Trains `configs/small_natural.py` (configs/small.py's model and budget on photo-textured
+   scenes, stereodiff_jax.data.natural) for the config's step budget (480 steps; 25 minutes
+   on 2 CPU cores here), checkpointing to runs/demo/checkpoints.
    Running the demo again resumes (or, when finished, skips) the training.
 2. Evaluates the final model on held-out synthetic pairs (another seed), on the bundled
    real Middlebury 2014 Motorcycle pair and, when ../shared/data/real exists, on the real
@@ -25,7 +26,9 @@ _REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--out", default="runs/demo", help="run and report folder")
-    ap.add_argument("--config", default=os.path.join(_REPO, "configs", "small.py"))
+    # the demo recipe on natural-statistics scenes; configs/small.py is the same recipe on
+    # the procedural noise-textured scenes
+    ap.add_argument("--config", default=os.path.join(_REPO, "configs", "small_natural.py"))
     ap.add_argument("--train_steps", type=int, default=None, help="override the step budget")
     ap.add_argument("--refine_stage_steps", type=int, default=None,
                     help="override train.refine_stage_steps (0: one joint stage)")
@@ -102,6 +105,8 @@ def main(argv=None) -> dict:
     steps_text = (f"{result.step} training steps" if not n2 else
                   f"{int(config.train.num_steps)} joint training steps, then {result.step} "
                   f"steps of a fresh refinement on the held stereo part,")
+    data_text = {"natural": "natural-statistics (photo-textured)"}.get(str(config.data.train),
+                                                                         "procedural synthetic")
     full["run"] = {"config": os.path.relpath(args.config, _REPO), "train_steps": result.step,
                    "refine_stage_steps": n2,
                    "train_seconds_this_call": train_s, "eval_seconds": eval_s,
@@ -111,8 +116,8 @@ def main(argv=None) -> dict:
         json.dump(full, f, indent=2)
 
     md = ["# stereodiff-jax demo report", "",
-          f"Config `{full['run']['config']}`, {steps_text} on procedural "
-          f"synthetic pairs ({config.train.batch_size} x {config.train.crop_size[0]} x "
+          f"Config `{full['run']['config']}`, {steps_text} on {data_text} "
+          f"pairs ({config.train.batch_size} x {config.train.crop_size[0]} x "
           f"{config.train.crop_size[1]} crops), {config.diffusion.num_steps} reverse steps. "
           f"Training took {train_s:.0f} s in this call, evaluation {eval_s:.0f} s "
           f"({full['run']['device']}).", ""]

@@ -234,3 +234,23 @@ def test_the_real_set_is_found_beside_the_repository(monkeypatch):
     from configs import smoke
 
     assert "real" not in heldout.held_out_sources(smoke.get_config(), 2, with_real=True)
+
+
+def test_the_shipped_real_weights_load_with_their_recipe():
+    """weights/small_real: the variables read, every parameter finite, and the saved config
+    is the one configs/small_real.py builds (a checkpoint of another config is refused)."""
+    import os
+
+    import jax
+
+    from stereodiff_jax.checkpoint import check_compatible, restore_variables
+    from stereodiff_jax.config_utils import load_config
+
+    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    variables, config = restore_variables(os.path.join(repo, "weights", "small_real"))
+    leaves = jax.tree_util.tree_leaves(variables["params"])
+    assert sum(x.size for x in leaves) == 2059234
+    assert all(np.isfinite(np.asarray(x)).all() for x in leaves)
+    check_compatible(config.to_dict(), load_config(os.path.join(
+        repo, "configs", "small_real.py")).to_dict(), "weights/small_real")
+    assert config.data.train == "natural"
