@@ -141,6 +141,19 @@ class Layer:
                 + self.q * (dx * dx + dy * dy) / (self.r * self.r))
 
 
+def _nearest_layer(layers, H: int, Wc: int):
+    """The left view's z-buffer on the canvas: (disparity, index) of the covering layer with
+    the largest disparity at each pixel."""
+    ys, xs = np.mgrid[0:H, 0:Wc].astype(np.float32)
+    best = np.full((H, Wc), -np.inf, np.float32)
+    idx = np.full((H, Wc), -1, np.int32)
+    for k, lay in enumerate(layers):
+        d = lay.disparity(xs, ys).astype(np.float32)
+        take = lay.mask & (d > best)
+        best[take], idx[take] = d[take], k
+    return best, idx
+
+
 def render_layers(layers, height: int, width: int, *, iterations: int = 24):
     """The exact two-view rendering of `layers` (see the module docstring).
 
@@ -150,13 +163,7 @@ def render_layers(layers, height: int, width: int, *, iterations: int = 24):
     H, W = height, width
     Wc = layers[0].mask.shape[1]
     ys, xs = np.mgrid[0:H, 0:Wc].astype(np.float32)
-    # left view: the nearest covering layer
-    best_l = np.full((H, Wc), -np.inf, np.float32)
-    id_l = np.full((H, Wc), -1, np.int32)
-    for k, lay in enumerate(layers):
-        d = lay.disparity(xs, ys).astype(np.float32)
-        take = lay.mask & (d > best_l)
-        best_l[take], id_l[take] = d[take], k
+    best_l, id_l = _nearest_layer(layers, H, Wc)  # the left view
     # right view: per layer, the left coordinate it shows at each right pixel
     xr, yr = xs[:, :W], ys[:, :W]
     best_r = np.full((H, W), -np.inf, np.float32)
@@ -300,8 +307,9 @@ def scene_layers(rng: np.random.Generator, H: int, W: int, max_disp: float,
     bottom = float(rng.uniform(0.0, 0.4)) * top
     lo_bg, hi_bg = max(bottom, 0.5), max(bottom + 0.35 * (top - bottom), 1.0)
     full = np.ones((H, Wc), bool)
-    bg = Layer(mask=full, d0=float(rng.uniform(lo_bg, hi_bg)))
-    bg.__dict__.update(_surface(rng, full[:, :W], bg.d0, lo_bg, hi_bg, settings.curved))
+    d_bg = float(rng.uniform(lo_bg, hi_bg))
+    bg = Layer(mask=full, d0=d_bg,
+               **_surface(rng, full[:, :W], d_bg, lo_bg, hi_bg, settings.curved))
     layers = [bg]
     n = int(rng.integers(settings.num_objects[0], settings.num_objects[1] + 1))
     for _ in range(n):
@@ -311,9 +319,8 @@ def scene_layers(rng: np.random.Generator, H: int, W: int, max_disp: float,
             continue
         lo = float(rng.uniform(lo_bg, top))
         d0 = float(rng.uniform(lo, top))
-        lay = Layer(mask=mask, d0=d0)
-        lay.__dict__.update(_surface(rng, mask, d0, max(lo * 0.9, 0.5), top, settings.curved))
-        layers.append(lay)
+        layers.append(Layer(mask=mask, d0=d0, **_surface(rng, mask, d0, max(lo * 0.9, 0.5),
+                                                          top, settings.curved)))
     if settings.family == "objects":
         for k, lay in enumerate(layers):
             lay.texture = photo_texture(rng, H, Wc,
@@ -322,13 +329,7 @@ def scene_layers(rng: np.random.Generator, H: int, W: int, max_disp: float,
         photo = photo_texture(rng, H, Wc)
         # which layer the left view shows on the canvas: there a layer wears the photograph;
         # where it is hidden in the left view it wears another one (what disocclusions show)
-        ys, xs = np.mgrid[0:H, 0:Wc].astype(np.float32)
-        best = np.full((H, Wc), -np.inf, np.float32)
-        top_id = np.full((H, Wc), -1, np.int32)
-        for k, lay in enumerate(layers):
-            d = lay.disparity(xs, ys)
-            take = lay.mask & (d > best)
-            best[take], top_id[take] = d[take], k
+        _, top_id = _nearest_layer(layers, H, Wc)
         fill = photo_texture(rng, H, Wc)
         for k, lay in enumerate(layers):
             lay.texture = np.where((top_id == k)[..., None], photo, fill)
