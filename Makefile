@@ -25,7 +25,7 @@ test-fast: $(STAMP)
 	$(PY) -m pytest -q -n 2 --dist loadfile -m "not slow" tests
 
 demo: $(STAMP)
-	$(PY) -m stereodiff_jax.demo
+	$(PY) -m stereodiff_jax.cli.demo
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

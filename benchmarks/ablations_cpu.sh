@@ -1,5 +1,5 @@
 #!/bin/bash
-# CPU-scale ablation tables (issue 8): every row of the paper's four tables on the CPU
+# CPU-scale ablation tables: every row of the paper's four tables on the CPU
 # recipe (configs/small.py) at 240 training steps per row (half the demo budget), seeds 0
 # and 1 for the refinement table. About 13 minutes per row with a U-Net (3.3 s per step
 # in a lane), 7 with none.
@@ -13,7 +13,7 @@ cd "$(dirname "$0")/.."
 STEPS=${STEPS:-240}
 OUT=${OUT:-runs/ablations}
 RES=benchmarks/results/ablations_cpu
-A=".venv/bin/python -u -m stereodiff_jax.ablations --recipe configs/small.py --out $OUT --train_steps $STEPS"
+A=".venv/bin/python -u -m stereodiff_jax.cli.ablations --recipe configs/small.py --out $OUT --train_steps $STEPS"
 mkdir -p "$OUT/rows"
 [ -d "$RES/rows" ] && cp -rn "$RES/rows/." "$OUT/rows/"
 [ -f "$RES/sgbm.json" ] && cp -n "$RES/sgbm.json" "$OUT/"

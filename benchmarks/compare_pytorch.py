@@ -49,8 +49,8 @@ def _jax_worker(args):
     import jax.numpy as jnp
     import numpy as np
 
-    from stereodiff_jax.config_utils import load_config, model_config
-    from stereodiff_jax.losses import stereodiffuer_loss, training_valid_mask
+    from stereodiff_jax.config import load_config, model_config
+    from stereodiff_jax.train.losses import stereodiffuer_loss, training_valid_mask
     from stereodiff_jax.models.stereodiffuer import StereoDiffuer, init_model_variables
 
     impl, impl2d = os.environ.get(_IMPL_ENV, args.impl), os.environ.get(_CONV2D_ENV, "xla")
@@ -79,7 +79,7 @@ def _jax_worker(args):
         return jax.grad(loss)(v["params"])
 
     progs = {}
-    from stereodiff_jax import host_memory
+    from stereodiff_jax.runtime import host_memory
 
     info = {"framework": "jax", "jax": jax.__version__, "impl": impl, "conv2d_impl": impl2d,
             "malloc_settings": dict(host_memory.applied)}
@@ -120,7 +120,7 @@ def _torch_worker(args):
     sys.path.insert(0, _HERE)
     if _REPO not in sys.path:
         sys.path.insert(0, _REPO)
-    from stereodiff_jax.config_utils import load_config, model_config
+    from stereodiff_jax.config import load_config, model_config
     from torch_stereo import StereoPart, load_flax_variables, stereo_loss
 
     torch.set_num_threads(os.cpu_count())
@@ -149,7 +149,7 @@ def _torch_worker(args):
         return loss
 
     progs = {"forward": fwd, "train_step": step}
-    from stereodiff_jax import host_memory
+    from stereodiff_jax.runtime import host_memory
 
     info = {"framework": "torch", "torch": torch.__version__, "layout": args.torch_layout,
             "malloc_settings": dict(host_memory.applied),
@@ -358,10 +358,10 @@ def _jax_profile(progs, args, out_dir):
 
 
 # JAX worker environments (--jax_variants): the package's XLA:CPU defaults ("package"),
-# without them ("ynnpack"), or with the convolutions on oneDNN (stereodiff_jax/onednn.py,
+# without them ("ynnpack"), or with the convolutions on oneDNN (stereodiff_jax/runtime/onednn.py,
 # pip install -e '.[onednn]'): all of them ("onednn": conv3d_impl and conv2d_impl) or the
 # 3-D ones only ("onednn3d"); "onednn_glibc" is "onednn" without the package's malloc
-# settings (stereodiff_jax/host_memory.py), on glibc's defaults. _IMPL_ENV overrides --impl.
+# settings (stereodiff_jax/runtime/host_memory.py), on glibc's defaults. _IMPL_ENV overrides --impl.
 _IMPL_ENV, _CONV2D_ENV = "STEREODIFF_BENCH_IMPL", "STEREODIFF_BENCH_CONV2D"
 _MALLOC_ENV = "STEREODIFF_MALLOC_DEFAULTS"
 JAX_VARIANTS = {"package": {}, "ynnpack": {"STEREODIFF_XLA_DEFAULTS": "0"},
@@ -423,7 +423,7 @@ def main(argv=None):
     ap.add_argument("--torch_layout", default="channels_last", choices=("channels_last", "default"))
     ap.add_argument("--torch_malloc", default="glibc", choices=("glibc", "package"),
                     help="PyTorch worker's malloc: glibc's defaults, or the package's settings "
-                         "(stereodiff_jax/host_memory.py)")
+                         "(stereodiff_jax/runtime/host_memory.py)")
     ap.add_argument("--rounds", type=int, default=5, help="alternations of JAX and PyTorch")
     ap.add_argument("--repeats", type=int, default=3, help="calls per turn (median taken)")
     ap.add_argument("--programs", default="forward,train_step")
@@ -435,7 +435,7 @@ def main(argv=None):
     ap.add_argument("--jax_variants", default="package",
                     help=f"comma list of JAX worker settings, each timed in every round: "
                          f"{sorted(JAX_VARIANTS)} (ynnpack: without the package's XLA:CPU "
-                         f"flags, stereodiff_jax/xla_flags.py)")
+                         f"flags, stereodiff_jax/runtime/xla_flags.py)")
     ap.add_argument("--torch_python", default=sys.executable,
                     help="the Python that has torch (default: this one)")
     ap.add_argument("--json", default=None)
@@ -538,4 +538,7 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    from stereodiff_jax.runtime import configure_cpu
+
+    configure_cpu()  # the package's XLA:CPU and malloc settings, before JAX starts
     main()

@@ -12,7 +12,7 @@ Writes one JSON with the top-level keys
               setting (bfloat16 + remat, see README "Memory"), each with the compiled
               program's XLA memory analysis, the device's peak bytes in use
               (`device.memory_stats()`, null where the backend has none, e.g. CPU), the
-              backend-independent estimate of `stereodiff_jax.memory`, XLA-counted FLOPs and
+              backend-independent estimate of `stereodiff_jax.train.memory`, XLA-counted FLOPs and
               the effective TFLOP/s
 Every value is measured on the device it ran on; `--tiny` swaps in the smoke config at
 64 x 128 (batch 1) so the same code path runs on a CPU in seconds.
@@ -34,10 +34,11 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from stereodiff_jax import inference, memory  # noqa: E402
-from stereodiff_jax import train_step as step_lib  # noqa: E402
-from stereodiff_jax.config_utils import apply_overrides, load_config, parse_overrides  # noqa: E402
-from stereodiff_jax.geometry import padding_for  # noqa: E402
+from stereodiff_jax import inference  # noqa: E402
+from stereodiff_jax.train import memory  # noqa: E402
+from stereodiff_jax.train import step as step_lib  # noqa: E402
+from stereodiff_jax.config import apply_overrides, load_config, parse_overrides  # noqa: E402
+from stereodiff_jax.data.geometry import padding_for  # noqa: E402
 from stereodiff_jax.models.stereodiffuer import SIZE_MULTIPLE  # noqa: E402
 
 KITTI_HW = (375, 1242)
@@ -206,4 +207,7 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
+    from stereodiff_jax.runtime import configure_cpu
+
+    configure_cpu()  # the package's XLA:CPU and malloc settings, before JAX starts
     main()

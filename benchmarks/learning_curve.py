@@ -33,7 +33,7 @@ _REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if _REPO not in sys.path:
     sys.path.insert(0, _REPO)
 
-from stereodiff_jax.heldout import held_out_sources, score, summarise  # noqa: E402
+from stereodiff_jax.evaluation.heldout import held_out_sources, score, summarise  # noqa: E402
 
 
 def plot(curve: dict, path: str) -> None:
@@ -89,9 +89,9 @@ def main(argv=None) -> dict:
     from absl import logging
 
     logging.set_verbosity(logging.WARNING)
-    from stereodiff_jax.config_utils import apply_overrides, load_config, parse_overrides
-    from stereodiff_jax.train_step import inference_variables
-    from stereodiff_jax.train_loop import train
+    from stereodiff_jax.config import apply_overrides, load_config, parse_overrides
+    from stereodiff_jax.train.step import inference_variables
+    from stereodiff_jax.train.loop import train
 
     config = load_config(args.config)
     apply_overrides(config, parse_overrides(args.set))
@@ -111,10 +111,10 @@ def main(argv=None) -> dict:
         with open(json_path) as f:
             curve = json.load(f)
     if curve["sgbm"] is None:
-        from stereodiff_jax import evaluation
+        from stereodiff_jax.evaluation import scoring as evaluation
 
         curve["sgbm"] = {}
-        from stereodiff_jax.heldout import RESCALED
+        from stereodiff_jax.evaluation.heldout import RESCALED
 
         for name, src in sources.items():
             rep = evaluation.evaluate_source(None, config, src, name=name, num_figures=0,
@@ -129,7 +129,7 @@ def main(argv=None) -> dict:
         os.replace(tmp, json_path)
 
     ckpt_dir = os.path.join(args.workdir, "checkpoints")
-    from stereodiff_jax.checkpoint import Checkpointer
+    from stereodiff_jax.train.checkpoint import Checkpointer
 
     ck = Checkpointer(ckpt_dir, async_save=False) if os.path.isdir(ckpt_dir) else None
     start = ck.latest_step() if ck is not None else None
@@ -184,4 +184,7 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
+    from stereodiff_jax.runtime import configure_cpu
+
+    configure_cpu()  # the package's XLA:CPU and malloc settings, before JAX starts
     main()

@@ -1,4 +1,4 @@
-"""Train/evaluation mismatches of issue 7, measured on a trained checkpoint.
+"""Train/evaluation mismatches, measured on a trained checkpoint.
 
     python benchmarks/mismatch_checks.py --checkpoint runs/curve_demo \
         --out benchmarks/results/mismatch_demo
@@ -42,7 +42,7 @@ class _Cropped:
 
 
 def _epe(variables, config, source, *, steps=None, with_sgbm=False, pad_fill=None):
-    from stereodiff_jax import evaluation
+    from stereodiff_jax.evaluation import scoring as evaluation
 
     rep = evaluation.evaluate_source(variables, config, source, name="synthetic",
                                      num_steps=steps, with_sgbm=with_sgbm, num_figures=0,
@@ -61,7 +61,7 @@ def main(argv=None):
     from absl import logging
 
     logging.set_verbosity(logging.WARNING)
-    from stereodiff_jax.checkpoint import restore_variables
+    from stereodiff_jax.train.checkpoint import restore_variables
     from stereodiff_jax.data.synthetic import SyntheticStereo
 
     variables, config = restore_variables(args.checkpoint)
@@ -114,4 +114,7 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    from stereodiff_jax.runtime import configure_cpu
+
+    configure_cpu()  # the package's XLA:CPU and malloc settings, before JAX starts
     main()

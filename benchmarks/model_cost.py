@@ -14,7 +14,7 @@ Prints (and writes as JSON):
   train_memory  XLA memory_analysis of the compiled full training step at the config's
                 batch size, with and without rematerialisation (compiled, not run)
   train_memory_settings
-                the backend-independent estimate of `stereodiff_jax.memory` (saved
+                the backend-independent estimate of `stereodiff_jax.train.memory` (saved
                 activations + parameters, gradients, Adam, EMA + the largest single op) for
                 float32 / bfloat16 / remat and their combinations, with the step's
                 XLA-counted TFLOPs (lowered, not compiled): a list of {"setting", "batch",
@@ -40,9 +40,9 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from stereodiff_jax import inference  # noqa: E402
-from stereodiff_jax import train_step as step_lib  # noqa: E402
-from stereodiff_jax.config_utils import load_config, model_config  # noqa: E402
-from stereodiff_jax.losses import stereodiffuer_loss, training_valid_mask  # noqa: E402
+from stereodiff_jax.train import step as step_lib  # noqa: E402
+from stereodiff_jax.config import load_config, model_config  # noqa: E402
+from stereodiff_jax.train.losses import stereodiffuer_loss, training_valid_mask  # noqa: E402
 from stereodiff_jax.models.stereodiffuer import (  # noqa: E402
     StereoDiffuer,
     abstract_variables,
@@ -229,7 +229,7 @@ def main(argv=None):
                 "train_step_tflops": _flops(compiled) / 1e12}
             emit("train_memory", mem)
     if "memory_settings" not in skip:
-        from stereodiff_jax import memory
+        from stereodiff_jax.train import memory
 
         tb = args.train_batch or int(config.train.batch_size)
         th = args.train_height or int(config.train.crop_size[0])
@@ -242,4 +242,7 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    from stereodiff_jax.runtime import configure_cpu
+
+    configure_cpu()  # the package's XLA:CPU and malloc settings, before JAX starts
     main()

@@ -8,7 +8,7 @@
    stereo part runs once, so K samples cost far less than K predictions.
 2. With the largest K, scores the three uncertainty maps (seed spread, 1 - confidence,
    abs(refined - initial)) against the refined map's error: AUSE on EPE and bad-3 and
-   Spearman's rho (`stereodiff_jax.uncertainty`), and writes OUT.json, OUT.md, OUT.png
+   Spearman's rho (`stereodiff_jax.evaluation.uncertainty`), and writes OUT.json, OUT.md, OUT.png
    (left image, error, the three maps) and OUT_sparsification.png.
 """
 
@@ -51,8 +51,9 @@ def main(argv=None) -> dict:
 
     import jax
 
-    from stereodiff_jax import evaluation, inference, uncertainty, viz
-    from stereodiff_jax.checkpoint import restore_variables
+    from stereodiff_jax.evaluation import scoring as evaluation, uncertainty, viz
+    from stereodiff_jax import inference
+    from stereodiff_jax.train.checkpoint import restore_variables
     from stereodiff_jax.data import datasets, io
 
     variables, config = restore_variables(args.checkpoint)
@@ -132,4 +133,7 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
+    from stereodiff_jax.runtime import configure_cpu
+
+    configure_cpu()  # the package's XLA:CPU and malloc settings, before JAX starts
     main()

@@ -29,7 +29,7 @@ def get_config() -> ml_collections.ConfigDict:
     m.gamma_channels = 32  # hourglass width c (c / 2c / 4c)
     m.sap_input = "l4"  # SAP reads layer4 of the left image ("gwc": the 320-ch feature)
     # Spec 1.7 multiplied SSB's o_s by N (resolution invariance); measured harmful: C' grew to
-    # hundreds-thousands and the U-Net ignored y (issue 7). Off: the paper's equation as written.
+    # hundreds-thousands and the U-Net ignored y. Off: the paper's equation as written.
     m.sap_scale_by_n = False
     m.use_ssb = True  # spatial saliency block (Table 2 ablation)
     m.use_csb = True  # channel saliency block (Table 2 ablation)
@@ -41,18 +41,13 @@ def get_config() -> ml_collections.ConfigDict:
     m.attention_residual = True  # inferred: C' = S + proj(attention) before the last 1x1
     m.cond_norm = "layer"  # ours: per-pixel LayerNorm on C' so the condition stays O(1) ("none")
     m.cond_image = False  # ours: add the left image to the condition (paper: Cat(C', D_ini) only)
-    m.cond_warp = False  # ours: add left - right(x - D_ini), the initial map's photometric error
-    m.cond_dini_detail = False  # ours: add D_ini - box(D_ini) in px at m.detail_radii (issue 7)
+    m.cond_dini_detail = False  # ours: add D_ini - box(D_ini) in px at m.detail_radii
     m.detail_radii = (1, 2, 4)
-    # ours: add max_9x9(D_ini) - D_ini and D_ini - min_9x9(D_ini) in px (issue 7)
-    m.cond_dini_extremes = False
-    m.extreme_radii = (4,)
     # ours: add guided - D_ini in px, the initial map through joint bilateral upsampling
     # guided by the left image (regression.guided_upsample; sigma_r in [-1, 1] image units)
     m.cond_dini_guided = False
     m.guided_sigma_r = 0.15
     m.guided_radius = 2
-    m.residual_base = "initial"  # the U-Net corrects norm(D_ini) (spec) or "guided" (ours)
     m.condition = "dini_and_cprime"  # or "dini_only": no SAP / C' ("diffusion without SAP")
     m.refinement = "diffusion"  # or "none" / "cnn" / "convgru" (Table "refinement strategies")
     m.norm = "batch"  # stereo-part normalisation: "batch" (GwcNet, paper) or "group" (tiny batches)
@@ -63,21 +58,15 @@ def get_config() -> ml_collections.ConfigDict:
     m.time_dim = 32  # sinusoidal embedding width of the schedule index j
     m.time_hidden = 128  # time MLP width
     m.residual_y0 = True  # inferred: y0_hat = norm(D_ini) + U-Net (zero-init last conv)
-    m.target = "disparity"  # what the diffusion denoises: "disparity" (paper) or "residual" (ours)
-    m.residual_scale = 24.0  # "residual" only: px per unit, y0 = clip((D - D_ini) / scale, -1, 1)
-    m.stop_grad_dini = False  # stop the gradient of D_ini inside the condition (ablation)
-    # Ours (issue 7): the factor on the gradient the refined terms send into the stereo part
-    # through the condition (features into SAP, confidences, D_ini); 1 = the paper, 0 = none.
-    m.condition_grad_scale = 1.0
     m.refine_stride = 1  # the U-Net runs at H / refine_stride (1 = full resolution)
     m.conv3d_impl = "auto"  # "fast" (CPU-friendly equivalent forms), "lax" (XLA's own), "auto" (fast on CPU)
     # "onednn" (3-D) and conv2d_impl = "onednn" (2-D): float32 convolutions on oneDNN, the
     # library PyTorch's CPU convolutions use (pip install -e '.[onednn]'; CPU only); "auto"
-    # picks them on a single CPU device where the extension builds (stereodiff_jax/onednn.py).
+    # picks them on a single CPU device where the extension builds (stereodiff_jax/runtime/onednn.py).
     m.conv2d_impl = "auto"  # "auto" | "xla" (XLA's own 2-D convs) | "onednn"
     m.remat = False  # rematerialise hourglasses, U-Net blocks and normalisations (memory)
     m.remat_policy = "nothing"  # what remat keeps: "nothing" | "dots" | "dots_no_batch"
-    m.compute_dtype = "float32"  # "bfloat16": convs / matmuls in bf16, float32 islands (issue 11)
+    m.compute_dtype = "float32"  # "bfloat16": convs / matmuls in bf16, float32 islands
 
     d = c.diffusion = ml_collections.ConfigDict()
     d.num_timesteps = 1000  # T
@@ -87,15 +76,7 @@ def get_config() -> ml_collections.ConfigDict:
     d.start = "noise"  # sampler start: "noise" (paper) or "dini" (SDEdit-style from D_ini)
     d.clip_y0 = True  # clip y0_hat to [-1, 1] at inference, noise recomputed from it
     d.train_refine_scales = (0, 1, 2)  # scales whose D_ini is refined in training (0=coarsest)
-    d.train_sampler_index_fraction = 0.0  # ours: share of examples whose j is a sampler index
-    d.train_sampler_inputs = False  # ours: those examples get the sampler's own input (see train_step.py)
-    d.train_noised = "target"  # paper: y^[j] noises y0; "initial" / "perturbed" (ours), see train_step.py
-    d.train_sampler_chain = False  # ours: ... computed by the whole chain from the start (n - 1 calls)
-    # ours, for train_noised = "perturbed": (ramp_max, shift_px, offset_px) of the ground
-    # truth's degradation (perturbation.perturb_disparity), and the share of examples that
-    # noise the initial map instead
-    d.train_perturb = (1.0, 2, 2.0)
-    d.train_perturb_initial_fraction = 0.0
+    d.train_noised = "target"  # paper: y^[j] noises y0; "initial" (ours), see train/step.py
     d.eval_seed = 0  # fixed PRNG seed of the start noise at evaluation
 
     t = c.train = ml_collections.ConfigDict()
@@ -114,12 +95,6 @@ def get_config() -> ml_collections.ConfigDict:
     t.loss_weights = (0.5, 0.7, 1.0)  # eta_k, coarsest to finest
     t.init_loss = "mse"  # penalty of the initial terms: "mse" (paper) or "smooth_l1"
     t.refine_loss = "mse"  # penalty of the refined terms: "mse" (paper) or "smooth_l1"
-    # Ours (issue 7): the refined terms weight the ground truth's edge-region pixels 1 + w
-    # (metrics.edge_region_masks); the paper's loss is unweighted (0).
-    t.refine_edge_weight = 0.0
-    # Ours (issue 7): the refined terms' penalty is refine_loss(e) + lambda e^2 (0 = the
-    # paper's refine_loss alone).
-    t.refine_mse_weight = 0.0
     t.adam_b1 = 0.9
     t.adam_b2 = 0.999
     t.checkpoint_every_steps = 2000
@@ -132,10 +107,6 @@ def get_config() -> ml_collections.ConfigDict:
     # refinement and its extra condition channels (checkpoint.REFINEMENT_FIELDS) may then
     # differ from the checkpoint's.
     t.init_fresh = ()
-    # Ours (issue 7), 0 in the paper's recipe: after the joint num_steps, train a fresh
-    # refinement operator for this many steps on the held stereo part
-    # (train_loop.stage_configs: stage 1 in <workdir>/stage1, stage 2 in <workdir>).
-    t.refine_stage_steps = 0
     t.trainable = "all"  # "refinement": update SAP, attention and U-Net only (stereo part held)
 
     da = c.data = ml_collections.ConfigDict()

@@ -34,20 +34,15 @@ def get_config():
     # all three initial terms. Set (0, 1, 2) for the paper's six-term loss.
     c.diffusion.train_refine_scales = (2,)
     # Start the sampler from norm(D_ini) noised to index 800 (what training saw there: 0.305 of
-    # the signal) rather than pure noise; measured 1.865 vs 1.988 px after one step (issue 7 (a)).
+    # the signal) rather than pure noise; measured 1.865 vs 1.988 px after one step.
     c.diffusion.start = "dini"
-    # Training noises the initial map, not the target (ours, issue 7): y^[j] =
+    # Training noises the initial map, not the target (ours): y^[j] =
     # q_sample(norm(D_ini), j), so the U-Net never learns to read the target out of y, which
     # at inference holds its own estimate. Frozen-stereo probe (held-out EPE, initial 1.436):
     # noised target 1.393 after 1 step / 1.507 after 4; noised target + the sampler's own
     # chain for half the examples 1.353 / 1.340; noised initial map 1.315 / 1.312.
     c.diffusion.train_noised = "initial"
-    # Sampler-index draws and the sampler's inputs (train_sampler_index_fraction = 0.5,
-    # train_sampler_inputs) were the previous recipe's answer to the same exposure bias;
-    # with the initial map noised they are not needed (the probe above drew j uniformly).
-    c.diffusion.train_sampler_index_fraction = 0.0
-    c.diffusion.train_sampler_inputs = False
-    # The CPU recipe (issue 7); the paper leaves all of these open. GroupNorm: batch 2 gives
+    # The CPU recipe; the paper leaves all of these open. GroupNorm: batch 2 gives
     # BatchNorm 16 values per channel at the hourglass bottleneck and running averages that
     # do not match training's batch statistics.
     m.norm = "group"
@@ -55,21 +50,19 @@ def get_config():
     # without it the U-Net has no cue of where an edge lies within 4 px. Not the paper's.
     m.cond_image = True
     # ... and the initial map's local detail in pixels (D_ini - box(D_ini) at radii 1, 2, 4;
-    # ours, issue 7): in norm(D_ini) a 1 px error is 1/32 unit, which no refiner learned to
+    # ours): in norm(D_ini) a 1 px error is 1/32 unit, which no refiner learned to
     # read (benchmarks/refiner_probe.py, CNN refiner: 1.436 -> 1.436 px without, 1.352 with).
     m.cond_dini_detail = True
     # ... and the initial map through joint bilateral upsampling guided by the left image, as
-    # guided - D_ini in px (ours, issue 7; the initial map itself stays bilinear, the
+    # guided - D_ini in px (ours; the initial map itself stays bilinear, the
     # paper's): the refinement's cue of where each depth step lies inside the 4 px ramp
     # bilinear upsampling makes of it. Demo recipe, step 480, held-out edge / non-edge gains
     # of the refined map over the initial one: +1.59 / +0.16, +1.25 / +0.08, +0.46 / +0.05 px
     # (our generator / second generator / Motorcycle; seed 1: +1.74 / +0.17, +1.33 / +0.22,
     # +0.57 / +0.05), against +0.03 / +0.09, +0.03 / +0.04, +0.01 / +0.05 without it.
     m.cond_dini_guided = True
-    # Measured and not adopted (issue 7, benchmarks/results/learning_curve_small_v3_*):
-    # model.target = "residual" (residual_scale 8 px), model.cond_warp and
-    # diffusion.train_sampler_chain; with all three the refinement became neutral
-    # (|refined - initial| <= 0.01 px after 480 steps) rather than helpful.
+    # Other condition channels, targets and training inputs were measured and not adopted:
+    # docs/experiments.md.
     t = c.train
     t.batch_size = 2
     t.crop_size = (128, 256)

@@ -4,7 +4,7 @@ stereo part of the longer recipe (configs/small_long.py), which stays as it was.
 
     python train.py --config configs/small_long.py --workdir runs/small_long
     python train.py --config configs/small_long_refine.py --workdir runs/small_long_refine
-    python -m stereodiff_jax.weights --checkpoint runs/small_long_refine --out weights/small_synthetic
+    python -m stereodiff_jax.cli.weights --checkpoint runs/small_long_refine --out weights/small_synthetic
 
 The shipped weights were made with train.init_from = the previous weights/small_synthetic
 (commit 2767a78, the EMA weights of a configs/small_long.py run) and

@@ -6,7 +6,7 @@ Half FlyingThings-like "objects" scenes, half single-image stereo (stereodiff_ja
 each scene's largest disparity in 0.2-0.95 D, with the RAFT-Stereo / IGEV augmentations;
 the same data as configs/small_real.py, which fine-tunes the shipped weights for hours.
 
-    python -m stereodiff_jax.demo --config configs/small_natural.py --out runs/demo
+    python -m stereodiff_jax.cli.demo --config configs/small_natural.py --out runs/demo
 """
 
 from configs import small

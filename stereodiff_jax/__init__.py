@@ -1,21 +1,19 @@
 """stereodiff-jax: a JAX/Flax implementation of StereoDiffuer.
 
-Modules (imports point downwards only):
-  schedule, sampler, metrics, geometry   the math, knowing nothing about models or data
-  data/                                  file formats, datasets, pipelines (NumPy only)
-  models/                                Flax Linen modules
-  losses, train_step, inference          compose the model with the math
-  train_loop, evaluation, cli/           the training loop, scoring, command-line tools
-  checkpoint, viz, baselines             utilities
+The package by stage (imports point down this list only):
+  runtime/      CPU settings (XLA flags, malloc) and the oneDNN convolution extension
+  data/         file formats, datasets, scene generators, input pipelines (NumPy only)
+  diffusion/    noise schedule, reverse sampler, the training input's degradations
+  models/       the Flax Linen network: features, cost volumes, aggregation, SAP,
+                cross-attention, condition, U-Net
+  config        configs/*.py files -> the typed pieces the code uses
+  inference     predict a disparity map from a pair (any size)
+  evaluation/   metrics, benchmark scoring, diagnostics, uncertainty, baselines, figures
+  train/        losses, train state and step, the loop, checkpoints, weights, memory estimates
+  export        a trained model as a serialized JAX program
+  cli/          the command-line tools: train, evaluate, demo, ablations, weights
+
+Importing the package changes no global state; see `stereodiff_jax.runtime.configure_cpu`.
 """
 
 __version__ = "0.1.0"
-
-from stereodiff_jax import host_memory as _host_memory  # noqa: E402
-from stereodiff_jax import xla_flags as _xla_flags  # noqa: E402
-
-# XLA:CPU convolutions through Eigen rather than YNNPACK (1.8x faster training on CPU;
-# see xla_flags.py), and XLA:CPU's per-call buffers kept in the heap rather than mapped and
-# faulted in on every call (host_memory.py). Both must run before JAX creates its backend.
-_xla_flags.apply_defaults()
-_host_memory.apply_defaults()

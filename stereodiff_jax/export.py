@@ -33,7 +33,7 @@ from typing import Callable, Optional, Sequence
 
 import numpy as np
 
-from stereodiff_jax.geometry import pad_to_multiple, padding_for, unpad
+from stereodiff_jax.data.geometry import pad_to_multiple, padding_for, unpad
 
 SIZE_MULTIPLE = 64  # models.stereodiffuer.SIZE_MULTIPLE, repeated to keep `load` model-free
 PAD_FILL = "reflect"  # inference.PAD_FILL
@@ -58,7 +58,7 @@ def export_predict(variables, config, height: Optional[int], width: Optional[int
 
     settings = inference.SamplerSettings.from_config(config, int(num_steps))
     # XLA's own convolution forms: oneDNN's are custom calls, which jax.export does not
-    # serialise (stereodiff_jax/onednn.py). Runtime fields only: the weights are the same.
+    # serialise (stereodiff_jax/runtime/onednn.py). Runtime fields only: the weights are the same.
     m = settings.model
     settings = dataclasses.replace(settings, model=dataclasses.replace(
         m, conv3d_impl="lax" if m.conv3d_impl == "lax" else "fast",
@@ -196,7 +196,7 @@ def main(argv: Optional[Sequence[str]] = None) -> dict:
                          f"{args.width}")
     if args.steps is not None and args.steps < 1:
         raise SystemExit(f"--steps must be at least 1, got {args.steps}")
-    from stereodiff_jax.checkpoint import restore_variables
+    from stereodiff_jax.train.checkpoint import restore_variables
 
     variables, config = restore_variables(args.checkpoint)
     steps = int(args.steps or config.diffusion.num_steps)
@@ -235,4 +235,7 @@ def _checkpoint_step(path: str) -> Optional[int]:
 
 
 if __name__ == "__main__":
+    from stereodiff_jax.runtime import configure_cpu
+
+    configure_cpu()  # the package's XLA:CPU and malloc settings, before JAX starts
     main()

@@ -18,19 +18,17 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from stereodiff_jax import schedule as sched_lib
-from stereodiff_jax.config_utils import model_config
-from stereodiff_jax.geometry import check_stereo_pair, pad_to_multiple, unpad
+from stereodiff_jax.diffusion import schedule as sched_lib
+from stereodiff_jax.config import model_config
+from stereodiff_jax.data.geometry import check_stereo_pair, pad_to_multiple, unpad
 from stereodiff_jax.models.regression import denormalize_disparity, resize_map
 from stereodiff_jax.models.stereodiffuer import (
     SIZE_MULTIPLE,
     ModelConfig,
     StereoDiffuer,
-    disparity_from_target,
     init_model_variables,
-    initial_target,
 )
-from stereodiff_jax.sampler import reverse_sample
+from stereodiff_jax.diffusion.sampler import reverse_sample
 
 
 @dataclasses.dataclass
@@ -72,11 +70,11 @@ def init_variables(config: ml_collections.ConfigDict, key: jax.Array) -> dict:
 
 def start_state(settings: SamplerSettings, schedule, cond, noise):
     """The sampler's start y^[j_max]: pure noise ("noise", the paper) or the initial map in
-    the diffusion's space (norm(D_ini); zeros for the residual target) noised to j_max in
+    the diffusion's space (norm(D_ini), the condition's last channel) noised to j_max in
     closed form ("dini", SDEdit-style: the signal fraction training saw there)."""
     if settings.start == "dini":
         j0 = jnp.full((noise.shape[0],), max(settings.indices), jnp.int32)
-        return sched_lib.q_sample(schedule, initial_target(settings.model, cond), j0, noise)
+        return sched_lib.q_sample(schedule, cond[..., -1], j0, noise)
     return noise
 
 
@@ -130,8 +128,7 @@ def predict_padded(variables, left, right, keys, *, settings: SamplerSettings,
 
     y0 = reverse_sample(denoise_fn, schedule, settings.indices, y_init, cond_k,
                         clip_y0=(-1.0, 1.0) if settings.clip_y0 else None)
-    dini = jnp.broadcast_to(out.disp_init[-1][None], (K, B, H, W)).reshape(K * B, H, W)
-    maps = disparity_from_target(cfg, resize_map(y0, H, W), dini).reshape(K, B, H, W)
+    maps = denormalize_disparity(resize_map(y0, H, W), cfg.max_disp).reshape(K, B, H, W)
     refined = maps[0] if K == 1 else jnp.mean(maps, axis=0)
     spread = jnp.std(maps, axis=0)
     initial = out.disp_init[-1]
@@ -241,7 +238,7 @@ def prepare_pair(left: np.ndarray, right: np.ndarray, pad_fill: Optional[str] = 
     l = np.asarray(left, np.float32) / 127.5 - 1.0
     r = np.asarray(right, np.float32) / 127.5 - 1.0
     # Reflected, not grey, padding: training never sees constant rows, and a constant band
-    # shifts GroupNorm's per-image statistics (issue 7 (b)); the pad is cropped away after.
+    # shifts GroupNorm's per-image statistics; the pad is cropped away after.
     lp, pad = pad_to_multiple(l, SIZE_MULTIPLE, fill=pad_fill or PAD_FILL)
     rp, _ = pad_to_multiple(r, SIZE_MULTIPLE, fill=pad_fill or PAD_FILL)
     return lp[None], rp[None], pad

@@ -6,7 +6,7 @@
 import os
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
-# The package's malloc settings (stereodiff_jax/host_memory.py) speed up repeated calls of
+# The package's malloc settings (stereodiff_jax/runtime/host_memory.py) speed up repeated calls of
 # big programs; the tests compile many small ones, which ran ~7 % slower with them
 # (tests/test_layers.py, two runs each way). tests/test_host_memory.py checks them itself.
 os.environ.setdefault("STEREODIFF_MALLOC_DEFAULTS", "0")
@@ -21,6 +21,12 @@ import jax  # noqa: E402
 # configs/ is installed as a package with stereodiff-jax; from a bare checkout the
 # repository root makes it importable.
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from stereodiff_jax.runtime import configure_cpu  # noqa: E402
+
+# The tools' XLA:CPU flags (malloc stays off, above), so the programs compiled here and in
+# the tools' subprocesses share their persistent-cache keys.
+configure_cpu()
 
 jax.config.update("jax_num_cpu_devices", 2)
 # Tests check numbers, not speed: skip most of XLA's optimisation passes to compile faster.
@@ -66,7 +72,7 @@ LEAN = {"scales": 1, "cond_dini_guided": False}
 
 def lean_smoke_config():
     """The smoke config with LEAN's model fields."""
-    from stereodiff_jax.config_utils import load_config
+    from stereodiff_jax.config import load_config
 
     c = load_config(os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
                                  "configs", "smoke.py"))

@@ -1,4 +1,4 @@
-"""The ablation switches of issue 8: attention modules against NumPy versions of their
+"""The ablation switches of the paper's tables: attention modules against NumPy versions of their
 papers' equations, the pyramid switch's scales and loss terms, and every switch tracing
 a full training step."""
 
@@ -7,8 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from stereodiff_jax import train_step as step_lib
-from stereodiff_jax.config_utils import load_config
+from stereodiff_jax.train import step as step_lib
+from stereodiff_jax.config import load_config
 from stereodiff_jax.models import attention_modules as am
 
 

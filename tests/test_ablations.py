@@ -7,7 +7,7 @@ import os
 import pytest
 
 from conftest import LEAN
-from stereodiff_jax import ablations
+from stereodiff_jax.cli import ablations
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -107,7 +107,7 @@ def test_runner_tiny_budget_writes_tables_and_skips_finished_rows(tmp_path, caps
 
 
 def test_overrides_parse_literals_and_refuse_unknown_fields():
-    from stereodiff_jax.config_utils import apply_overrides, load_config, parse_overrides
+    from stereodiff_jax.config import apply_overrides, load_config, parse_overrides
 
     ov = parse_overrides(["model.scales=2", "data.synthetic_hw=(64,128)", "model.attention=se",
                           "train.learning_rate=1e-3", "model.use_ssb=False"])

@@ -344,7 +344,7 @@ def test_synthetic_variety_keeps_the_layout_and_the_geometry():
         Variety(object_slant=-0.1)
     # the config's fields reach the training source only; bad values name the config
     from configs import small
-    from stereodiff_jax import train_loop
+    from stereodiff_jax.train import loop as train_loop
 
     cfg = small.get_config()
     cfg.data.synthetic_size = 2

@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from stereodiff_jax import metrics
+from stereodiff_jax.evaluation import metrics
 from stereodiff_jax.cli import evaluate
 from stereodiff_jax.data import io
 
@@ -73,7 +73,7 @@ def test_kitti_submission_export(tmp_path):
 
 
 def test_ground_truth_beyond_max_disp_and_ndisp_are_reported():
-    from stereodiff_jax.evaluation import _RangeCheck
+    from stereodiff_jax.evaluation.scoring import _RangeCheck
 
     gt = np.array([[10.0, 70.0], [0.0, 64.0]], np.float32)  # 2 of 3 valid pixels >= 64
     check = _RangeCheck("middlebury", 64.0, bounded=False)
@@ -97,7 +97,7 @@ def test_non_positive_counts_are_refused(flag, value, capsys):
 
 
 def test_packaged_configs_are_found_by_name_from_any_folder(tmp_path, monkeypatch):
-    from stereodiff_jax.config_utils import load_config, resolve_config_path
+    from stereodiff_jax.config import load_config, resolve_config_path
 
     monkeypatch.chdir(tmp_path)
     for name in ("smoke", "smoke.py", "configs/smoke.py"):

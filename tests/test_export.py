@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from stereodiff_jax import export, inference
-from stereodiff_jax.config_utils import load_config
+from stereodiff_jax.config import load_config
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 H, W = 70, 130  # pads to 128 x 192

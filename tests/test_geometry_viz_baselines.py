@@ -3,7 +3,8 @@ import numpy as np
 import pytest
 import skimage.data
 
-from stereodiff_jax import baselines, geometry, metrics, viz
+from stereodiff_jax.evaluation import baselines, metrics, viz
+from stereodiff_jax.data import geometry
 from stereodiff_jax.data import io
 
 

@@ -1,4 +1,5 @@
-"""The package's malloc settings (stereodiff_jax/host_memory.py): when they apply, and that
+"""The package's malloc settings (stereodiff_jax/runtime/host_memory.py): when they apply, that only
+`runtime.configure_cpu()` applies them (importing the package changes nothing), and that
 they stop XLA:CPU's large per-call buffers from being faulted in again on every call."""
 
 import json
@@ -9,7 +10,7 @@ import sys
 
 import pytest
 
-from stereodiff_jax import host_memory
+from stereodiff_jax.runtime import host_memory
 
 _REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -33,9 +34,16 @@ def test_settings_respect_the_user_and_the_platform():
 
 
 _PROBE = r"""
-import json, resource, sys
+import importlib, json, os, pkgutil, resource, sys
 import stereodiff_jax
-from stereodiff_jax import host_memory
+for m in pkgutil.walk_packages(stereodiff_jax.__path__, "stereodiff_jax."):
+    importlib.import_module(m.name)  # every module: none may change the process
+from jax._src import xla_bridge
+from stereodiff_jax import runtime
+from stereodiff_jax.runtime import host_memory
+at_import = {"malloc": dict(host_memory.applied), "backend": xla_bridge.backends_are_initialized(),
+             "xla_flags": os.environ.get("XLA_FLAGS", "")}
+configured = runtime.configure_cpu()
 import jax, jax.numpy as jnp
 f = jax.jit(lambda x: jnp.sin(x) * 2.0 + 1.0)  # a 128 MiB output, allocated on every call
 x = jnp.ones((32 * 1024 * 1024,), jnp.float32)
@@ -46,7 +54,8 @@ for _ in range(48):
     y.block_until_ready()
     faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - r0)
     del y
-print(json.dumps({"applied": host_memory.applied, "faults": faults}))
+print(json.dumps({"applied": host_memory.applied, "faults": faults, "at_import": at_import,
+                  "configured": configured}))
 """
 
 
@@ -57,7 +66,7 @@ def test_large_buffers_are_reused_instead_of_faulted_in_on_every_call():
         # jax_disable_most_optimizations for the subprocesses of other tests)
         env = {k: v for k, v in os.environ.items()
                if k not in ("GLIBC_TUNABLES", host_memory.DISABLE_ENV)
-               and not k.startswith(("MALLOC_", "JAX_"))}
+               and not k.startswith(("MALLOC_", "JAX_")) and k != "XLA_FLAGS"}
         env.update(extra_env, PYTHONPATH=_REPO)
         out = subprocess.run([sys.executable, "-c", _PROBE], env=env, capture_output=True,
                              text=True, timeout=300)
@@ -69,6 +78,11 @@ def test_large_buffers_are_reused_instead_of_faulted_in_on_every_call():
         pytest.skip("not glibc: the settings do not apply here")
     assert on["applied"] == {"M_ARENA_MAX": 1, "M_MMAP_MAX": 0, "M_TRIM_THRESHOLD": -1}
     assert off["applied"] == {}
+    # Importing the package and all its modules changes nothing: no malloc settings, no
+    # XLA flags, no backend; configure_cpu() applies both settings.
+    assert on["at_import"] == {"malloc": {}, "backend": False, "xla_flags": ""}, on["at_import"]
+    assert on["configured"]["malloc"] == on["applied"]
+    assert on["configured"]["xla_flags"] == ["--xla_cpu_experimental_ynn_fusion_type=individual_dot"]
     pages = 32 * 1024 * 1024 * 4 // 4096  # 32,768 pages of 4 KiB in the output
     # Without the settings every call maps the output afresh and touches each page. With
     # them the heap grows for a few calls before its freed blocks are taken again (for 2 to

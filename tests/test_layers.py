@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from stereodiff_jax import onednn
+from stereodiff_jax.runtime import onednn
 from stereodiff_jax.models import layers as L
 
 # Every form; "onednn" only where its extension builds (tests/test_onednn.py says why not).
@@ -137,7 +137,7 @@ def test_batchnorm_matches_flax_values_statistics_and_gradients(train):
 
 
 def test_package_xla_cpu_flags_respect_the_user():
-    from stereodiff_jax import xla_flags
+    from stereodiff_jax.runtime import xla_flags
 
     env = {}
     assert xla_flags.apply_defaults(env) == ["--xla_cpu_experimental_ynn_fusion_type=individual_dot"]

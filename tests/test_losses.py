@@ -4,8 +4,8 @@ import optax
 import pytest
 from configs import default
 
-from stereodiff_jax import train_step as step_lib
-from stereodiff_jax.losses import masked_mse, stereodiffuer_loss, training_valid_mask
+from stereodiff_jax.train import step as step_lib
+from stereodiff_jax.train.losses import masked_mse, stereodiffuer_loss, training_valid_mask
 
 
 def test_valid_mask_excludes_zero_max_and_nonfinite():
@@ -58,7 +58,7 @@ def test_stage_configs_follow_the_paper_recipe():
 
 
 def test_smooth_l1_hand_computed():
-    from stereodiff_jax.losses import masked_loss
+    from stereodiff_jax.train.losses import masked_loss
 
     gt = jnp.array([[10.0, 10.0, 10.0, 0.0]])
     pred = jnp.array([[10.5, 12.0, 6.0, 99.0]])  # errors 0.5, 2, -4; the last is invalid
@@ -101,48 +101,3 @@ def test_ema_update_with_warmed_up_decay():
     np.testing.assert_allclose(step_lib.ema_update(ema, params, 10**6, 0.99)["w"], [0.1, 1.0],
                                rtol=1e-5)
 
-
-def test_refine_edge_weight_hand_computed():
-    # gt [1, 3, 4]: a 10 -> 20 step between columns 1 and 2. Seeds are the pixels whose right
-    # or lower neighbour differs by > 1 px (column 1, rows 0-1: the last row is never a seed);
-    # dilated 3x3, the edge region is columns 0-2 of every row, column 3 is non-edge.
-    gt = jnp.array([[[10.0, 10.0, 20.0, 20.0]] * 3])
-    valid = training_valid_mask(gt, 192)
-    init = gt[None]
-    ref = (gt + jnp.array([2.0, 2.0, 2.0, 1.0]))[None]  # edge errors 2 px, non-edge 1 px
-    _, plain = stereodiffuer_loss(init, ref, gt, valid, weights=(1.0,), refine_scales=(0,))
-    assert float(plain["ref_0"]) == pytest.approx((9 * 4 + 3 * 1) / 12)
-    # w = 3: edge pixels count 4 times -> (36 * 4 + 3) / (9 * 4 + 3)
-    _, wtd = stereodiffuer_loss(init, ref, gt, valid, weights=(1.0,), refine_scales=(0,),
-                                refine_edge_weight=3.0)
-    assert float(wtd["ref_0"]) == pytest.approx((36 * 4 + 3) / 39)
-    assert float(wtd["init_0"]) == 0.0  # the initial terms are never weighted
-    with pytest.raises(ValueError, match="refine_edge_weight"):
-        stereodiffuer_loss(init, ref, gt, valid, weights=(1.0,), refine_scales=(0,),
-                           refine_edge_weight=-1.0)
-    for bad in (-0.5, float("nan")):
-        c = default.get_config()
-        c.train.refine_edge_weight = bad
-        with pytest.raises(ValueError, match="train.refine_edge_weight must be a number"):
-            step_lib.StepSettings.from_config(c)
-
-
-def test_refine_mse_weight_hand_computed():
-    # errors 0.5 px (smooth L1 0.125) and 3 px (2.5) on the refined map, none on the initial:
-    # with lambda = 0.2 each pixel adds 0.2 e^2 (0.05, 1.8).
-    gt = jnp.full((1, 1, 2), 10.0)
-    valid = training_valid_mask(gt, 192)
-    ref = (gt + jnp.array([0.5, 3.0]))[None]
-    kw = dict(weights=(1.0,), refine_scales=(0,), refine_loss="smooth_l1")
-    _, plain = stereodiffuer_loss(gt[None], ref, gt, valid, **kw)
-    assert float(plain["ref_0"]) == pytest.approx((0.125 + 2.5) / 2)
-    _, mixed = stereodiffuer_loss(gt[None], ref, gt, valid, refine_mse_weight=0.2, **kw)
-    assert float(mixed["ref_0"]) == pytest.approx((0.125 + 0.05 + 2.5 + 1.8) / 2)
-    assert float(mixed["init_0"]) == 0.0
-    with pytest.raises(ValueError, match="refine_mse_weight must be >= 0"):
-        stereodiffuer_loss(gt[None], ref, gt, valid, refine_mse_weight=-0.1, **kw)
-    for bad in (-0.5, float("nan")):  # the ConfigDict itself refuses non-numbers
-        c = default.get_config()
-        c.train.refine_mse_weight = bad
-        with pytest.raises(ValueError, match="train.refine_mse_weight must be a number"):
-            step_lib.StepSettings.from_config(c)

@@ -1,4 +1,4 @@
-"""The training-memory estimate (stereodiff_jax.memory) and benchmarks/gpu_check.py's CPU path."""
+"""The training-memory estimate (stereodiff_jax.train.memory) and benchmarks/gpu_check.py's CPU path."""
 
 import json
 import os
@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import pytest
 
 from conftest import LEAN, lean_smoke_config
-from stereodiff_jax import memory
+from stereodiff_jax.train import memory
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -34,7 +34,7 @@ def table():
 
 
 def test_estimate_state_is_parameters_gradients_adam_and_ema(table):
-    from stereodiff_jax import train_step as step_lib
+    from stereodiff_jax.train import step as step_lib
     from stereodiff_jax.models.stereodiffuer import count_params
 
     c = lean_smoke_config()

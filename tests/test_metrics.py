@@ -3,7 +3,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from stereodiff_jax import metrics as M
+from stereodiff_jax.evaluation import metrics as M
 
 
 def test_hand_built_case():

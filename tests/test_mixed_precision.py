@@ -8,8 +8,8 @@ import pytest
 
 from conftest import lean_smoke_config
 from stereodiff_jax import inference
-from stereodiff_jax import train_step as step_lib
-from stereodiff_jax.config_utils import load_config
+from stereodiff_jax.train import step as step_lib
+from stereodiff_jax.config import load_config
 from stereodiff_jax.data.synthetic import SyntheticStereo
 
 STEPS = 20
@@ -108,7 +108,7 @@ def test_bfloat16_predict_stays_close_to_float32_on_the_bundled_pair():
     import cv2
 
     from stereodiff_jax.data.datasets import BundledMiddlebury
-    from stereodiff_jax.checkpoint import restore_variables
+    from stereodiff_jax.train.checkpoint import restore_variables
 
     variables, config = restore_variables("weights/small_synthetic")
     s = BundledMiddlebury()[0]

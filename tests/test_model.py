@@ -7,14 +7,12 @@ import numpy as np
 import pytest
 
 from stereodiff_jax import inference
-from stereodiff_jax import train_step as step_lib
-from stereodiff_jax.config_utils import load_config, model_config
+from stereodiff_jax.train import step as step_lib
+from stereodiff_jax.config import load_config, model_config
+from stereodiff_jax.models.regression import denormalize_disparity, normalize_disparity
 from stereodiff_jax.models.stereodiffuer import (
-    ModelConfig,
     StereoDiffuer,
     StereoOutputs,
-    diffusion_target,
-    disparity_from_target,
 )
 
 H, W = 64, 128
@@ -82,8 +80,7 @@ def test_outputs_have_one_structure_and_the_documented_shapes(config):
     assert [c.shape for c in ev.confidence] == [(2, 4, 8), (2, 8, 16), (2, 16, 32)]
     assert ev.condition.shape == (3, 2, H, W, cfg.cond_channels + 3 * cfg.cond_image
                                   + len(cfg.detail_radii) * cfg.cond_dini_detail
-                                  + 2 * len(cfg.extreme_radii) * cfg.cond_dini_extremes
-                                  + cfg.cond_dini_guided + 3 * cfg.cond_warp + 1)
+                                  + cfg.cond_dini_guided + 1)
     assert ev.saliency.shape == (2, H // 4, W // 4, cfg.channels[3])
     assert ev.guided.shape == ev.disp_init.shape if cfg.cond_dini_guided else ev.guided is None
     with pytest.raises(ValueError, match="multiple of 64"):
@@ -199,7 +196,7 @@ def test_predict_after_fitting_refines_toward_ground_truth(config, fit, batch):
 
 
 @pytest.mark.parametrize("overrides", [{"refine_stride": 2}, {"remat": True},
-                                       {"residual_y0": False, "stop_grad_dini": True},
+                                       {"residual_y0": False},
                                        {"norm": "batch", "cond_norm": "none"},
                                        {"condition": "dini_only"}])
 def test_option_variants_trace_with_consistent_shapes(config, batch, overrides):
@@ -226,52 +223,6 @@ def test_option_variants_trace_with_consistent_shapes(config, batch, overrides):
     assert refined.shape == initial.shape == conf.shape == spread.shape == (1, H, W)
 
 
-def test_condition_grad_scale_scales_the_condition_gradient_into_the_stereo_part(config):
-    """model.condition_grad_scale: the condition's values do not depend on it; the gradient
-    of a function of the condition reaches the feature extractor and the regularisers
-    multiplied by it (0: exactly zero), while SAP and the cross-attention get theirs whole."""
-    config = config.copy_and_resolve_references()
-    config.model.scales = 1  # one regulariser to pass the gradient through is enough
-    variables = inference.init_variables(config, jax.random.PRNGKey(6))
-    x = jax.random.uniform(jax.random.PRNGKey(7), (1, H, W, 3), minval=-1, maxval=1)
-    conds, grads = {}, {}
-    for scale in (1.0, 0.25, 0.0):
-        c = config.copy_and_resolve_references()
-        c.model.condition_grad_scale = scale
-        model = StereoDiffuer(model_config(c))
-
-        def cond_sum(params, model=model):
-            out = model.apply({**variables, "params": params}, x, jnp.roll(x, -4, axis=2))
-            return jnp.sum(out.condition ** 2), out.condition
-
-        grads[scale], conds[scale] = jax.jit(jax.grad(cond_sum, has_aux=True))(
-            variables["params"])
-    # equal up to float32 round-off: the three programs differ, and XLA fuses (and
-    # contracts to FMAs) the guided upsampling's sums differently in each
-    np.testing.assert_allclose(conds[0.25], conds[1.0], rtol=0, atol=1e-4)
-    np.testing.assert_allclose(conds[0.0], conds[1.0], rtol=0, atol=1e-4)
-    stereo = [k for k in grads[1.0] if k.startswith(("features", "gamma"))]
-    assert {"features", "gamma0"} <= set(stereo), sorted(grads[1.0])
-    for k in stereo + ["sap", "cross_attention"]:
-        full, quarter, zero = (jax.tree_util.tree_leaves(grads[s][k]) for s in (1.0, 0.25, 0.0))
-        scale = 1.0 if k in ("sap", "cross_attention") else 0.25
-        assert sum(float(jnp.abs(g).sum()) for g in full) > 0, k
-        for f, q, z in zip(full, quarter, zero):
-            np.testing.assert_allclose(q, scale * f, rtol=1e-4, atol=1e-6 * float(
-                jnp.abs(f).max()))
-            if k not in ("sap", "cross_attention"):
-                assert not np.any(np.asarray(z)), k
-            else:
-                np.testing.assert_allclose(z, f, rtol=1e-4, atol=1e-6 * float(jnp.abs(f).max()))
-
-
-@pytest.mark.parametrize("bad", [-0.1, 1.5, float("nan"), "half", True])
-def test_condition_grad_scale_refuses_values_outside_0_1(config, bad):
-    fields = {**config.model.to_dict(), "condition_grad_scale": bad}
-    with pytest.raises(ValueError, match="condition_grad_scale must be a number in"):
-        ModelConfig.from_dict(fields)
-
-
 def test_lax_and_fast_conv_forms_give_the_same_network(config):
     variables = inference.init_variables(config, jax.random.PRNGKey(4))
     x = jax.random.uniform(jax.random.PRNGKey(5), (1, H, W, 3), minval=-1, maxval=1)
@@ -292,20 +243,18 @@ def _denoiser(config, variables, batch):
     right = step_lib.normalize_images(batch["right"])
     cond = jax.jit(lambda v: model.apply(v, left, right).condition[-1])(variables)
 
-    dini = jax.jit(lambda v: model.apply(v, left, right).disp_init[-1])(variables)
-
     @jax.jit
     def f(y, j, c):  # the denoiser's output in px
         y0 = model.apply(variables, y, jnp.full((1,), j, jnp.int32), c,
                          method=StereoDiffuer.denoise)
-        return disparity_from_target(cfg, y0, dini)
+        return denormalize_disparity(y0, cfg.max_disp)
 
-    gt_n = diffusion_target(cfg, jnp.asarray(batch["disp"]), dini)
+    gt_n = normalize_disparity(jnp.asarray(batch["disp"]), cfg.max_disp)
     return f, cond, gt_n
 
 
 def test_refinement_listens_to_y_and_to_the_condition_after_fitting(config, fit, batch):
-    """The failure of issue 7: y and C' did not reach the U-Net's output. After the fixture's
+    """A failure seen before: y and C' did not reach the U-Net's output. After the fixture's
     40 steps, at j = 0 (where training's y is the target itself) the output must follow y,
     and at j = 800 (y mostly noise) it must depend on C'."""
     state, _, _ = fit

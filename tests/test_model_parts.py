@@ -197,7 +197,7 @@ def test_full_config_parameter_counts_match_spec():
 
 def test_small_config_parameter_counts_match_spec():
     from configs import small
-    from stereodiff_jax.config_utils import model_config
+    from stereodiff_jax.config import model_config
 
     counts = param_breakdown(abstract_variables(model_config(small.get_config()), 128, 256)["params"])
     spec = {"backbone": 0.379e6, "regularization": 0.980e6, "sap_attention": 0.060e6,

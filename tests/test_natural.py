@@ -7,7 +7,8 @@ import cv2
 import numpy as np
 import pytest
 
-from stereodiff_jax import evaluation, inference
+from stereodiff_jax.evaluation import scoring as evaluation
+from stereodiff_jax import inference
 from stereodiff_jax.data import datasets, io, natural, pipeline
 
 
@@ -84,7 +85,7 @@ def test_natural_dataset_switches_and_errors():
     assert not any("motorcycle" in name for _, name in natural.PHOTOS)
     assert len(natural.photo_bank()) == len(natural.PHOTOS)
     from configs import small
-    from stereodiff_jax import train_loop
+    from stereodiff_jax.train import loop as train_loop
 
     cfg = small.get_config()
     cfg.data.train, cfg.data.natural_size, cfg.data.natural_family = "natural", 3, "single_image"
@@ -224,7 +225,7 @@ def test_real_summary_means_over_pairs_and_sgbm_wins():
 def test_the_real_set_is_found_beside_the_repository(monkeypatch):
     import os
 
-    from stereodiff_jax import heldout
+    from stereodiff_jax.evaluation import heldout
 
     repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     if not os.environ.get("STEREODIFF_REAL_ROOT"):
@@ -243,8 +244,8 @@ def test_the_shipped_real_weights_load_with_their_recipe():
 
     import jax
 
-    from stereodiff_jax.checkpoint import check_compatible, restore_variables
-    from stereodiff_jax.config_utils import load_config
+    from stereodiff_jax.train.checkpoint import check_compatible, restore_variables
+    from stereodiff_jax.config import load_config
 
     repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     variables, config = restore_variables(os.path.join(repo, "weights", "small_real"))

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from jax import lax
 
-from stereodiff_jax import onednn
+from stereodiff_jax.runtime import onednn
 from stereodiff_jax.models import layers as L
 
 pytestmark = pytest.mark.skipif(

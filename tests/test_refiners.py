@@ -6,8 +6,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from stereodiff_jax import inference
-from stereodiff_jax.config_utils import load_config
-from stereodiff_jax.losses import stereodiffuer_loss
+from stereodiff_jax.config import load_config
+from stereodiff_jax.train.losses import stereodiffuer_loss
 from stereodiff_jax.models import refiners as rf
 
 

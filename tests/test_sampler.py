@@ -5,8 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from stereodiff_jax import schedule as S
-from stereodiff_jax.sampler import reverse_sample
+from stereodiff_jax.diffusion import schedule as S
+from stereodiff_jax.diffusion.sampler import reverse_sample
 
 SCHED = S.cosine_schedule()
 REF = S.cosine_schedule_np()

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from stereodiff_jax import schedule as S
+from stereodiff_jax.diffusion import schedule as S
 
 
 def _f(u, s=0.008):

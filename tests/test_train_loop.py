@@ -15,15 +15,15 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from conftest import LEAN
-from stereodiff_jax import train_step as step_lib
-from stereodiff_jax.checkpoint import (
+from stereodiff_jax.train import step as step_lib
+from stereodiff_jax.train.checkpoint import (
     Checkpointer,
     CheckpointReadError,
     ConfigMismatchError,
     restore_variables,
 )
-from stereodiff_jax.config_utils import load_config
-from stereodiff_jax.train_loop import train
+from stereodiff_jax.config import load_config
+from stereodiff_jax.train.loop import train
 
 # orbax's async reader leaves coroutines behind after a refused or failed read; the garbage
 # collector reports them later, in whichever test runs then. Harmless.
@@ -43,7 +43,7 @@ EVALUATE_TOOL = os.path.join(os.path.dirname(sys.executable), "stereodiff-evalua
 
 def _config():
     """The smoke config with COMMON applied, as the subprocesses below see it."""
-    from stereodiff_jax.config_utils import apply_overrides, parse_overrides
+    from stereodiff_jax.config import apply_overrides, parse_overrides
 
     config = load_config(os.path.join(REPO, "configs", "smoke.py"))
     apply_overrides(config, parse_overrides([a.removeprefix("--config.") for a in COMMON]))
@@ -142,7 +142,7 @@ def test_shared_workdir_is_checked(tmp_path, monkeypatch):
     """A process that cannot see process 0's config.json (no shared filesystem) stops."""
     from jax.experimental import multihost_utils
 
-    from stereodiff_jax import train_loop
+    from stereodiff_jax.train import loop as train_loop
 
     monkeypatch.setattr(jax, "process_count", lambda: 2)
     monkeypatch.setattr(jax, "process_index", lambda: 1)
@@ -272,10 +272,10 @@ def test_non_finite_state_stops_without_saving(full, tmp_path):
     """A NaN that appears at step 1 is caught at the first log / checkpoint step (2) by the
     flag the step carries on the device, and nothing is saved. (The NaN comes from the
     initial weights, so the compiled program is the cached one of the runs above.)"""
-    from stereodiff_jax import weights
+    from stereodiff_jax.cli import weights as weights_cli
 
     init = tmp_path / "nan_init"
-    weights.main(["--checkpoint", str(full), "--out", str(init)])
+    weights_cli.main(["--checkpoint", str(full), "--out", str(init)])
     arrays = dict(np.load(init / "variables.npz"))
     name = next(k for k in sorted(arrays) if k.startswith("params/") and arrays[k].ndim == 4)
     arrays[name] = np.full_like(arrays[name], np.nan)
@@ -321,11 +321,11 @@ def test_one_and_two_devices_give_the_same_loss_and_gradients():
 def test_shipped_weights_round_trip_and_diagnose(full, tmp_path):
     """Inference weights exported from a checkpoint load with restore_variables (same
     arrays), run evaluate.py --diagnose, and a mismatched file is refused by name."""
-    from stereodiff_jax import weights
     from stereodiff_jax.cli import evaluate
+    from stereodiff_jax.cli import weights as weights_cli
 
     out = tmp_path / "w"
-    weights.main(["--checkpoint", str(full), "--out", str(out), "--info", "data=smoke"])
+    weights_cli.main(["--checkpoint", str(full), "--out", str(out), "--info", "data=smoke"])
     v_ck, c_ck = restore_variables(str(full))
     v_w, c_w = restore_variables(str(out))
     assert c_w.to_dict() == c_ck.to_dict()
@@ -382,7 +382,7 @@ def test_learning_curve_script_writes_and_resumes(tmp_path):
 
 
 def test_model_fields_added_after_a_checkpoint_read_as_their_defaults():
-    from stereodiff_jax.checkpoint import config_differences
+    from stereodiff_jax.train.checkpoint import config_differences
 
     saved = {"model": {"max_disp": 64}, "diffusion": {"num_timesteps": 1000}}
     current = {"model": {"max_disp": 64, "condition": "dini_and_cprime"},
@@ -394,20 +394,16 @@ def test_model_fields_added_after_a_checkpoint_read_as_their_defaults():
 
 
 def test_diffusion_fields_added_after_a_checkpoint_read_as_the_default_configs():
-    # the weights shipped until 2026-12-17 were written before diffusion.train_perturb
-    # existed: with the field at configs/default.py's value they still load (stage 2 of the
-    # shipped weights started from them); at another value they are refused.
+    # a checkpoint written before a diffusion field existed reads as if it held
+    # configs/default.py's value of it; another value in the current config is refused
     from configs import default
-    from stereodiff_jax.checkpoint import config_differences
+    from stereodiff_jax.train.checkpoint import config_differences
 
     d = default.get_config().diffusion
     saved = {"model": {}, "diffusion": {"num_timesteps": 1000}}
-    current = {"model": {}, "diffusion": {"num_timesteps": 1000,
-                                          "train_perturb": list(d.train_perturb),
-                                          "train_perturb_initial_fraction":
-                                              d.train_perturb_initial_fraction}}
+    current = {"model": {}, "diffusion": {"num_timesteps": 1000, "train_noised": d.train_noised,
+                                          "train_refine_scales": list(d.train_refine_scales)}}
     assert config_differences(saved, current) == []
-    current["diffusion"]["train_perturb_initial_fraction"] = 0.5
+    current["diffusion"]["train_noised"] = "initial"
     assert config_differences(saved, current) == [
-        "diffusion.train_perturb_initial_fraction: checkpoint "
-        f"{d.train_perturb_initial_fraction!r} != config 0.5"]
+        f"diffusion.train_noised: checkpoint {d.train_noised!r} != config 'initial'"]

@@ -1,87 +1,16 @@
-"""Training inputs that emulate the sampler (train_step._sampler_input) against a NumPy
-re-derivation of the deterministic reverse chain, and the residual target's round trip."""
+"""Training-step options: what trains (train.trainable, init_from, init_fresh), what the
+forward process noises (diffusion.train_noised) and the condition's extra channels."""
+
+import functools
 
 import jax
 import pytest
 import jax.numpy as jnp
 import numpy as np
 
-from stereodiff_jax import schedule as sched_lib
-from stereodiff_jax import train_step as step_lib
-from stereodiff_jax.config_utils import load_config, model_config
-from stereodiff_jax.models.stereodiffuer import (
-    StereoDiffuer,
-    diffusion_target,
-    disparity_from_target,
-    init_model_variables,
-)
-
-INDICES = (0, 88, 355, 800)
-
-
-def _model_and_condition():
-    c = load_config("configs/smoke.py")
-    c.model.target = "residual"
-    c.model.residual_scale = 8.0
-    cfg = model_config(c)
-    v = init_model_variables(cfg, jax.random.PRNGKey(0), 64, 128)
-    # The U-Net's last conv starts at zero (refined = initial); give it weights so that every
-    # call of the chain changes the state.
-    out = v["params"]["unet"]["out"]
-    out["kernel"] = 0.3 * jax.random.normal(jax.random.PRNGKey(1), out["kernel"].shape)
-    model = StereoDiffuer(cfg)
-    x = jax.random.uniform(jax.random.PRNGKey(2), (1, 64, 128, 3), minval=-1, maxval=1)
-    cond = jax.jit(lambda v: model.apply(v, x, jnp.roll(x, -3, axis=2)).condition[-1])(v)
-    return c, cfg, model, v, cond
-
-
-def test_chain_inputs_equal_the_reverse_chain_at_every_index():
-    c, cfg, model, v, cond = _model_and_condition()
-    n = len(INDICES)
-    cond4 = jnp.concatenate([cond] * n, axis=0)
-    pos = jnp.arange(n, dtype=jnp.int32)  # one example per sampler position
-    eps = jax.random.normal(jax.random.PRNGKey(3), cond4.shape[:-1])
-    schedule = sched_lib.cosine_schedule(1000, 0.008)
-    settings = step_lib.StepSettings(model=cfg, sampler_indices=INDICES, sampler_index_fraction=1.0,
-                                     sampler_inputs=True, sampler_chain=True, start="dini")
-    got = np.asarray(jax.jit(lambda v: step_lib._sampler_input(
-        model, v, schedule, settings, jnp.zeros_like(eps), cond4, jnp.asarray(INDICES), pos,
-        eps))(v))
-
-    den = jax.jit(lambda y, j: model.apply(v, y, jnp.full((n,), j, jnp.int32), cond4,
-                                           method=StereoDiffuer.denoise))
-    abar = np.asarray(schedule.alpha_bar, np.float64)
-    desc = sorted(INDICES, reverse=True)
-    # start "dini" of the residual target: the initial map is residual 0, noised to 800
-    y = np.sqrt(1.0 - abar[desc[0]]) * np.asarray(eps, np.float64)
-    states = [y]
-    for jc, jn in zip(desc[:-1], desc[1:]):
-        y0 = np.clip(np.asarray(den(jnp.asarray(y, jnp.float32), jc), np.float64), -1, 1)
-        eps_hat = (y - np.sqrt(abar[jc]) * y0) / np.sqrt(1.0 - abar[jc])
-        y = np.sqrt(abar[jn]) * y0 + np.sqrt(1.0 - abar[jn]) * eps_hat
-        states.append(y)
-    for p in range(n):  # example p sits at INDICES[p], reached after n - 1 - p steps
-        np.testing.assert_allclose(got[p], states[n - 1 - p][p], atol=2e-5)
-    # the chain moved: the inputs at different indices differ
-    assert np.abs(got[0] - got[n - 1]).mean() > 1e-3
-
-
-def test_residual_target_round_trip_and_clip():
-    c = load_config("configs/smoke.py")
-    c.model.target = "residual"
-    c.model.residual_scale = 8.0
-    cfg = model_config(c)
-    dini = jnp.asarray([[10.0, 20.0, 30.0]])
-    gt = jnp.asarray([[12.0, 20.0, 50.0]])
-    y = diffusion_target(cfg, gt, dini)
-    np.testing.assert_allclose(y, [[0.25, 0.0, 1.0]])  # (gt - dini) / 8, clipped at 1
-    np.testing.assert_allclose(disparity_from_target(cfg, y, dini), [[12.0, 20.0, 38.0]])
-    # the paper's target: norm(D) = 2 D / max_disp - 1, independent of D_ini
-    c.model.target = "disparity"
-    cfg2 = model_config(c)
-    np.testing.assert_allclose(diffusion_target(cfg2, gt, dini), 2 * gt / 64 - 1, rtol=1e-6)
-    np.testing.assert_allclose(disparity_from_target(cfg2, 2 * gt / 64 - 1, dini), gt, rtol=1e-6)
-
+from stereodiff_jax.train import step as step_lib
+from stereodiff_jax.config import load_config, model_config
+from stereodiff_jax.models.stereodiffuer import StereoDiffuer, init_model_variables
 
 @pytest.mark.parametrize("refinement,attention", [("diffusion", "sap"), ("cnn", "se")])
 def test_trainable_refinement_holds_the_stereo_part_exactly(refinement, attention,
@@ -145,17 +74,17 @@ def test_init_from_starts_the_ema_at_the_loaded_weights(random_smoke_batch, lean
 
 
 def test_init_fresh_keeps_a_new_refinement_and_loads_the_rest(random_smoke_batch, lean_smoke):
-    """train.init_fresh = ("unet",): a U-Net with more condition channels (the extremes) starts
+    """train.init_fresh = ("unet",): a U-Net with more condition channels (the guided cue) starts
     fresh on a loaded stereo part; the config check lets only refinement fields differ."""
-    from stereodiff_jax.checkpoint import (REFINEMENT_FIELDS, ConfigMismatchError,
+    from stereodiff_jax.train.checkpoint import (REFINEMENT_FIELDS, ConfigMismatchError,
                                            check_compatible)
 
     old = lean_smoke()
     new = lean_smoke()
-    new.model.cond_dini_extremes = True
+    new.model.cond_dini_guided = True  # off in the lean config: one more condition channel
     new.train.ema_decay = 0.99
     new.train.warmup_steps = 0  # (a warm-up's first learning rate is 0)
-    with pytest.raises(ConfigMismatchError, match="cond_dini_extremes"):
+    with pytest.raises(ConfigMismatchError, match="cond_dini_guided"):
         check_compatible(old.to_dict(), new.to_dict(), "ckpt")
     check_compatible(old.to_dict(), new.to_dict(), "ckpt", REFINEMENT_FIELDS)
     other = lean_smoke()
@@ -187,23 +116,6 @@ def test_init_fresh_keeps_a_new_refinement_and_loads_the_rest(random_smoke_batch
     assert moved["unet"] > 0 and moved["features"] == 0.0, moved
 
 
-def test_warp_right_samples_linearly_and_the_condition_carries_the_photometric_error():
-    from stereodiff_jax.models.regression import resize_map
-    from stereodiff_jax.models.stereodiffuer import warp_right
-
-    r = jnp.broadcast_to(jnp.arange(10.0)[None, None, :, None], (1, 2, 10, 1))
-    # x - 2.5: column 5 reads 2.5; columns left of 2.5 read column 0 (clamped)
-    np.testing.assert_allclose(warp_right(r, jnp.full((1, 2, 10), 2.5))[0, 0, :, 0],
-                               [0, 0, 0, 0.5, 1.5, 2.5, 3.5, 4.5, 5.5, 6.5])
-    cfg, left, out = _smoke_condition(cond_warp=True)
-    right = jnp.roll(left, -3, axis=2)
-    cc = cfg.cond_channels + 3 * cfg.cond_image + len(cfg.detail_radii) * cfg.cond_dini_detail
-    assert out.condition.shape[-1] == cc + 3 + 1
-    expect = left - warp_right(right, out.disp_init[-1])
-    np.testing.assert_allclose(out.condition[-1, ..., cc:cc + 3], resize_map(expect, 64, 128),
-                               atol=1e-5)
-
-
 def _numpy_windows(d, r):
     """[(2r + 1)^2, N, h, w]: every shift of the edge-padded d inside the window."""
     h, w = d.shape[1:]
@@ -211,6 +123,7 @@ def _numpy_windows(d, r):
     return np.stack([p[:, a:a + h, b:b + w] for a in range(2 * r + 1) for b in range(2 * r + 1)])
 
 
+@functools.lru_cache(maxsize=None)
 def _smoke_condition(shapes_only=False, **model_fields):
     """(model config, outputs) of the smoke config with `model_fields` set, on a random left
     image and its copy shifted by 3 px (as ShapeDtypeStructs with `shapes_only`). The
@@ -244,49 +157,18 @@ def test_local_detail_matches_numpy_and_the_condition_carries_it_in_pixels():
     spike[0, 2, 2] = 9.0
     assert float(local_detail(jnp.asarray(spike), (1,))[0, 2, 2, 0]) == pytest.approx(8.0)
 
-    cfg, _, out = _smoke_condition(cond_dini_detail=True, cond_warp=True)
+    cfg, _, out = _smoke_condition(cond_dini_guided=True)  # the guided test's network
     cc = cfg.cond_channels + 3 * cfg.cond_image
     nd = len(cfg.detail_radii)
-    assert out.condition.shape[-1] == cc + nd + 3 + 1
+    assert cfg.cond_dini_detail and out.condition.shape[-1] == cc + nd + 1 + 1
     np.testing.assert_allclose(out.condition[-1, ..., cc:cc + nd],
                                local_detail(out.disp_init[-1], cfg.detail_radii), atol=1e-4)
-
-
-def test_local_extremes_match_numpy_and_the_condition_carries_them_after_the_detail():
-    from stereodiff_jax.models.stereodiffuer import local_detail, local_extremes
-
-    d = np.random.default_rng(1).normal(size=(2, 9, 11)).astype(np.float32) * 5
-    got = np.asarray(local_extremes(jnp.asarray(d), (1, 3)))
-    assert got.shape == (2, 9, 11, 4)
-    for i, r in enumerate((1, 3)):
-        win = _numpy_windows(d, r)
-        np.testing.assert_allclose(got[..., 2 * i], win.max(0) - d, atol=1e-5)
-        np.testing.assert_allclose(got[..., 2 * i + 1], d - win.min(0), atol=1e-5)
-    # a bilinear ramp 10 -> 30 px between columns 3 and 7: on the ramp the two channels sum
-    # to at most the step (20 px); at its top one is 0 and the other holds the whole step;
-    # beyond r = 4 columns from the ramp both are 0
-    ramp = np.interp(np.arange(16), [3, 7], [10.0, 30.0]).astype(np.float32)
-    ex = np.asarray(local_extremes(jnp.asarray(np.tile(ramp, (1, 5, 1))), (4,)))[0, 2]
-    np.testing.assert_allclose(ex[5], [10.0, 10.0])
-    np.testing.assert_allclose(ex[:, 0] + ex[:, 1] <= 20.0 + 1e-5, True)
-    np.testing.assert_allclose(ex[7], [0.0, 20.0])
-    np.testing.assert_allclose(ex[12], [0.0, 0.0])
-
-    cfg, _, out = _smoke_condition(cond_dini_detail=True, cond_dini_extremes=True,
-                                   extreme_radii=(2, 4))
-    cc = cfg.cond_channels + 3 * cfg.cond_image
-    nd = len(cfg.detail_radii)
-    assert out.condition.shape[-1] == cc + nd + 4 + 1
-    np.testing.assert_allclose(out.condition[-1, ..., cc:cc + nd],
-                               local_detail(out.disp_init[-1], cfg.detail_radii), atol=1e-4)
-    np.testing.assert_allclose(out.condition[-1, ..., cc + nd:cc + nd + 4],
-                               local_extremes(out.disp_init[-1], (2, 4)), atol=1e-4)
 
 
 def test_the_condition_carries_the_guided_upsampling_minus_the_initial_map():
     cfg, _, out = _smoke_condition(cond_dini_guided=True)
-    cc = (cfg.cond_channels + 3 * cfg.cond_image + len(cfg.detail_radii) * cfg.cond_dini_detail
-          + 2 * len(cfg.extreme_radii) * cfg.cond_dini_extremes)  # the channels before it
+    cc = (cfg.cond_channels + 3 * cfg.cond_image
+          + len(cfg.detail_radii) * cfg.cond_dini_detail)  # the channels before it
     assert out.condition.shape[-1] == cc + 1 + 1 and out.guided.shape == out.disp_init.shape
     np.testing.assert_allclose(out.condition[..., cc], out.guided - out.disp_init, atol=1e-4)
     # a rearrangement of the initial map's own values, not a new map (the unit test of
@@ -295,26 +177,6 @@ def test_the_condition_carries_the_guided_upsampling_minus_the_initial_map():
     assert float(jnp.abs(out.guided - out.disp_init).max()) > 1e-3
     _, _, plain = _smoke_condition(shapes_only=True)
     assert plain.guided is None and plain.condition.shape[-1] == cc + 1
-
-
-def test_residual_base_guided_starts_the_refinement_at_the_guided_map():
-    from stereodiff_jax.models.regression import normalize_disparity
-
-    c = load_config("configs/smoke.py")
-    c.model.cond_dini_guided = True
-    c.model.residual_base = "guided"
-    cfg = model_config(c)
-    v = init_model_variables(cfg, jax.random.PRNGKey(0), 64, 128)
-    left = jax.random.uniform(jax.random.PRNGKey(2), (1, 64, 128, 3), minval=-1, maxval=1)
-    model = StereoDiffuer(cfg)
-    out = jax.jit(lambda v: model.apply(v, left, jnp.roll(left, -3, axis=2)))(v)
-    cond = out.condition[-1]
-    y0 = jax.jit(lambda v: model.apply(v, jnp.zeros(cond.shape[:-1]), jnp.zeros((1,), jnp.int32),
-                                       cond, method=StereoDiffuer.denoise))(v)  # zero last conv
-    np.testing.assert_allclose(y0, normalize_disparity(out.guided[-1], cfg.max_disp), atol=1e-5)
-    c.model.cond_dini_guided = False
-    with pytest.raises(ValueError, match="needs cond_dini_guided"):
-        model_config(c)
 
 
 def _refined_epe_of_what_is_noised(c, settings, batch, monkeypatch):
@@ -349,39 +211,3 @@ def test_train_noised_chooses_what_the_forward_process_noises(noised, random_smo
     with pytest.raises(ValueError, match="train_noised"):
         step_lib.StepSettings.from_config(c)
 
-
-@pytest.mark.parametrize("perturb, fraction", [((0.0, 0, 0.0), 0.0), ((1.0, 2, 2.0), 0.0),
-                                               ((1.0, 2, 2.0), 1.0)])
-def test_train_noised_perturbed(perturb, fraction, random_smoke_batch, monkeypatch, lean_smoke):
-    # As above (no noise, identity U-Net): the refined map is the degraded ground truth. At
-    # zero strength it is the ground truth; at the default strengths it is off by a little
-    # (ramp, shift by <= 2 px, offset field <= 2 px); with every example taking the initial
-    # map instead (fraction 1) it is the initial map.
-    c = lean_smoke()
-    c.diffusion.train_noised = "perturbed"
-    c.diffusion.train_perturb = perturb
-    c.diffusion.train_perturb_initial_fraction = fraction
-    c.diffusion.train_refine_scales = (2,)
-    settings = step_lib.StepSettings.from_config(c)
-    assert settings.perturb == perturb and settings.perturb_initial_fraction == fraction
-    ref, init = _refined_epe_of_what_is_noised(c, settings, random_smoke_batch(), monkeypatch)
-    if fraction == 1.0:
-        assert ref == pytest.approx(init, rel=1e-4)
-    elif perturb[0] == 0.0:
-        assert ref < 1e-3
-    else:
-        assert 0.05 < ref < 4.0 and abs(ref - init) > 0.05
-
-
-@pytest.mark.parametrize("field, value", [("train_perturb", (1.5, 2, 2.0)),
-                                          ("train_perturb", (1.0, 1.5, 2.0)),
-                                          ("train_perturb", (1.0, 2, -1.0)),
-                                          ("train_perturb", (1.0, 2)),
-                                          ("train_perturb_initial_fraction", 1.5),
-                                          ("train_perturb_initial_fraction", float("nan"))])
-def test_train_perturb_refuses_bad_values(field, value):
-    c = load_config("configs/smoke.py")
-    c.diffusion.train_noised = "perturbed"
-    c.diffusion[field] = value
-    with pytest.raises(ValueError, match=field):
-        step_lib.StepSettings.from_config(c)

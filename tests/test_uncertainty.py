@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from stereodiff_jax import uncertainty as unc
+from stereodiff_jax.evaluation import uncertainty as unc
 
 
 def test_sparsification_curve_by_hand():

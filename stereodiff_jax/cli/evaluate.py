@@ -86,8 +86,8 @@ def load_model(args):
     import jax
 
     from stereodiff_jax import inference
-    from stereodiff_jax.checkpoint import check_compatible, restore_variables
-    from stereodiff_jax.config_utils import load_config
+    from stereodiff_jax.train.checkpoint import check_compatible, restore_variables
+    from stereodiff_jax.config import load_config
 
     if args.checkpoint:
         variables, config = restore_variables(args.checkpoint)
@@ -142,7 +142,8 @@ def make_source(args, config):
 def own_pair(args, variables, config):
     import numpy as np
 
-    from stereodiff_jax import inference, viz
+    from stereodiff_jax import inference
+    from stereodiff_jax.evaluation import viz
     from stereodiff_jax.data import io
 
     left, right = io.read_stereo_pair(args.left, args.right)
@@ -151,7 +152,7 @@ def own_pair(args, variables, config):
                              num_samples=args.uncertainty or 1)
     os.makedirs(args.out, exist_ok=True)
     if args.uncertainty:
-        from stereodiff_jax.evaluation import uncertainty_maps
+        from stereodiff_jax.evaluation.scoring import uncertainty_maps
 
         name = UNCERTAINTY_MAPS[args.uncertainty_map]
         if name == "seed spread" and args.uncertainty < 2:
@@ -202,7 +203,7 @@ def main(argv=None):
         return own_pair(args, variables, config)
     if not args.dataset:
         raise SystemExit("give --dataset, or --left and --right")
-    from stereodiff_jax import evaluation
+    from stereodiff_jax.evaluation import scoring as evaluation
 
     source = make_source(args, config)
     if args.kitti_submission:
@@ -221,7 +222,7 @@ def main(argv=None):
     else:
         text = evaluation.format_tables(args.dataset, report)
     if "uncertainty" in report:
-        from stereodiff_jax import uncertainty
+        from stereodiff_jax.evaluation import uncertainty
 
         text += "\n" + uncertainty.format_table(args.dataset, report["uncertainty"],
                                                 report["uncertainty_samples"])
@@ -230,7 +231,7 @@ def main(argv=None):
                                 f"{args.dataset}: sparsification, {args.uncertainty} samples")
         full[args.dataset]["uncertainty"] = report["uncertainty"]
     if args.diagnose:
-        from stereodiff_jax import diagnostics
+        from stereodiff_jax.evaluation import diagnostics
 
         diag = diagnostics.diagnose(variables, config, source, max_pairs=args.max_pairs,
                                     num_steps=args.steps)
@@ -247,6 +248,9 @@ def main(argv=None):
 
 def run():
     """Console entry point (the report stays in the files and on stdout)."""
+    from stereodiff_jax.runtime import configure_cpu
+
+    configure_cpu()  # the package's XLA:CPU and malloc settings, before JAX starts
     main()
 
 

@@ -21,7 +21,7 @@ import sys
 from absl import app, flags
 from ml_collections import config_flags
 
-from stereodiff_jax.config_utils import resolve_config_path
+from stereodiff_jax.config import resolve_config_path
 
 config_flags.DEFINE_config_file("config", None, "config file or packaged config name",
                                 lock_config=True)
@@ -73,15 +73,18 @@ def main(argv):
             kw = dict(coordinator_address=FLAGS.coordinator, num_processes=FLAGS.num_processes,
                       process_id=FLAGS.process_id)
         jax.distributed.initialize(**kw)
-    from stereodiff_jax.train_loop import train_stages
+    from stereodiff_jax.train.loop import train
 
-    result = train_stages(FLAGS.config, FLAGS.workdir)
+    result = train(FLAGS.config, FLAGS.workdir)
     if jax.process_index() == 0:
         print(f"finished at step {result.step}; checkpoints in {FLAGS.workdir}/checkpoints")
 
 
 def run():
     """Console entry point."""
+    from stereodiff_jax.runtime import configure_cpu
+
+    configure_cpu()  # the package's XLA:CPU and malloc settings, before JAX starts
     try:
         argv = resolve_argv(sys.argv)
     except FileNotFoundError as e:

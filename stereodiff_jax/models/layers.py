@@ -39,7 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from stereodiff_jax import onednn
+from stereodiff_jax.runtime import onednn
 
 IMPLS = ("fast", "lax", "onednn")
 

@@ -28,7 +28,6 @@ from stereodiff_jax.models.features import FeatureExtractor
 from stereodiff_jax.models.refiners import REFINEMENTS, CNNRefiner, ConvGRURefiner
 from stereodiff_jax.models.layers import REMAT_POLICIES
 from stereodiff_jax.models.regression import (
-    denormalize_disparity,
     guided_upsample,
     normalize_disparity,
     resize_map,
@@ -61,7 +60,7 @@ class ModelConfig:
     sap_scale_by_n: bool = False
     use_ssb: bool = True
     use_csb: bool = True
-    # The module that turns layer4 into S (issue 8, Table "attention mechanisms"): "sap"
+    # The module that turns layer4 into S (Table "attention mechanisms"): "sap"
     # (the paper's), "none" (S = F), "se", "cbam", "gc" or "nonlocal" (attention_modules).
     attention: str = "sap"
     # Cost-volume pyramid scales (Table "ablation results"): 3 = H/16, H/8, H/4 (the paper);
@@ -73,11 +72,7 @@ class ModelConfig:
     attention_residual: bool = True
     cond_norm: str = "layer"
     cond_image: bool = False
-    # Ours, off in the paper's config: the photometric error of the initial map, left image
-    # minus the right image sampled at x - D_ini (3 channels), at the U-Net's resolution.
-    # It marks where D_ini is wrong, the cue classic refinement networks are given.
-    cond_warp: bool = False
-    # Ours, off in the paper's config (issue 7): the initial map's local detail in pixels,
+    # Ours, off in the paper's config: the initial map's local detail in pixels,
     # D_ini - box_{2r+1}(D_ini) for r in `detail_radii`, one channel each, at the U-Net's
     # resolution. norm(D_ini) alone holds a 1 px error as 2/max_disp units next to O(1)
     # channels of C' and the image: no refiner learned from it (a frozen-stereo probe: a CNN
@@ -85,17 +80,7 @@ class ModelConfig:
     # benchmarks/refiner_probe.py).
     cond_dini_detail: bool = False
     detail_radii: tuple = (1, 2, 4)
-    # Ours, off in the paper's config (issue 7): the initial map's local extremes in pixels,
-    # max_{(2r+1)^2}(D_ini) - D_ini and D_ini - min_{(2r+1)^2}(D_ini) for r in
-    # `extreme_radii`, two channels each. Bilinear upsampling from H/4 turns a depth edge into
-    # a ramp some 4 px wide, which alone costs 6.3 px of edge EPE on held-out crops (ground
-    # truth subsampled x4 and upsampled back); the extremes hand the refiner both sides of the
-    # step, so it only has to choose between them along the image edge. Frozen-stereo probe
-    # (benchmarks/refiner_probe.py, CNN refiner, 600 steps): edge EPE 8.566 -> 8.509 px
-    # without them, -> 8.211 with them (non-edge 1.023 -> 0.912 / 0.848).
-    cond_dini_extremes: bool = False
-    extreme_radii: tuple = (4,)
-    # Ours, off in the paper's config (issue 7): the initial map upsampled by joint bilateral
+    # Ours, off in the paper's config: the initial map upsampled by joint bilateral
     # upsampling guided by the left image (`regression.guided_upsample`), as one channel
     # guided - D_ini in pixels at the U-Net's resolution. The initial map itself stays the
     # paper's bilinear upsampling; this hands the refinement where each depth step lies
@@ -104,15 +89,11 @@ class ModelConfig:
     cond_dini_guided: bool = False
     guided_sigma_r: float = 0.15
     guided_radius: int = 2
-    # What the U-Net's output corrects (with residual_y0): "initial" (norm(D_ini), the spec)
-    # or "guided" (ours, needs cond_dini_guided: norm of the guided upsampling, so the
-    # refinement starts from the cue and learns what is left).
-    residual_base: str = "initial"
-    # The diffusion condition (issue 8, the paper's "diffusion without SAP" row):
+    # The diffusion condition (the paper's "diffusion without SAP" row):
     # "dini_and_cprime" (the paper: C' and norm(D_ini)) or "dini_only" (no SAP, no
     # cross-attention: the U-Net sees norm(D_ini), and the image with cond_image).
     condition: str = "dini_and_cprime"
-    # The refinement operator (issue 8, Table "refinement strategies"): "diffusion" (the
+    # The refinement operator (Table "refinement strategies"): "diffusion" (the
     # paper), "none" (the initial map is the output), "cnn" (one feed-forward residual
     # update) or "convgru" (four ConvGRU updates); models/refiners.py.
     refinement: str = "diffusion"
@@ -124,27 +105,15 @@ class ModelConfig:
     time_dim: int = 32
     time_hidden: int = 128
     residual_y0: bool = True
-    # What the diffusion denoises (ours, issue 7): "disparity" (the paper: y0 = norm(D) in
-    # [-1, 1], 1 unit = D / 2 px) or "residual" (y0 = (D - D_ini) / residual_scale, clipped to
-    # [-1, 1]). See `diffusion_target`.
-    target: str = "disparity"
-    residual_scale: float = 24.0  # px per unit of the residual target (D / 8 at D = 192)
-    stop_grad_dini: bool = False
-    # Ours (issue 7): the gradient that the refined terms send into the stereo part through
-    # the condition's inputs (the image features SAP reads, the confidences the
-    # cross-attention queries with, D_ini) multiplied by this factor; forward values are
-    # unchanged. 1 = the paper (end to end); 0 = stop_gradient: the refined terms train SAP,
-    # the cross-attention and the U-Net only, and the initial terms alone the stereo part.
-    condition_grad_scale: float = 1.0
     refine_stride: int = 1
     conv3d_impl: str = "auto"
     # 2-D convolutions (feature extractor, U-Net): "xla" (XLA's own), "onednn" (float32 on
-    # oneDNN, stereodiff_jax/onednn.py; the `onednn` extra) or "auto" (oneDNN on a single CPU
-    # device where available, else XLA's). Ours, issue 12.
+    # oneDNN, stereodiff_jax/runtime/onednn.py; the `onednn` extra) or "auto" (oneDNN on a single CPU
+    # device where available, else XLA's). Ours.
     conv2d_impl: str = "auto"
     remat: bool = False
     remat_policy: str = "nothing"  # what a rematerialised block keeps: layers.checkpoint_policy
-    # Mixed precision (issue 11): parameters, optimiser state, normalisation statistics,
+    # Mixed precision: parameters, optimiser state, normalisation statistics,
     # the cost heads' softmax / soft-argmin, the attention softmaxes, the sampler and the
     # loss stay float32; convolutions and matmuls run in this dtype.
     compute_dtype: str = "float32"
@@ -168,26 +137,12 @@ class ModelConfig:
         if self.condition not in ("dini_and_cprime", "dini_only"):
             raise ValueError(f"condition must be 'dini_and_cprime' or 'dini_only', got "
                              f"{self.condition!r}")
-        if self.target not in ("disparity", "residual"):
-            raise ValueError(f"target must be 'disparity' or 'residual', got {self.target!r}")
         if not (isinstance(self.guided_sigma_r, (int, float)) and self.guided_sigma_r > 0):
             raise ValueError(f"guided_sigma_r must be a positive number (image units), got "
                              f"{self.guided_sigma_r!r}")
         if not (isinstance(self.guided_radius, int) and self.guided_radius >= 1):
             raise ValueError(f"guided_radius must be an integer >= 1 (low-resolution samples), "
                              f"got {self.guided_radius!r}")
-        if self.residual_base not in ("initial", "guided"):
-            raise ValueError(f"residual_base must be 'initial' or 'guided', got "
-                             f"{self.residual_base!r}")
-        if self.residual_base == "guided" and not self.cond_dini_guided:
-            raise ValueError("residual_base = 'guided' needs cond_dini_guided = True")
-        if not self.residual_scale > 0:
-            raise ValueError(f"residual_scale must be positive (px), got {self.residual_scale}")
-        if (not isinstance(self.condition_grad_scale, (int, float))
-                or isinstance(self.condition_grad_scale, bool)
-                or not 0.0 <= self.condition_grad_scale <= 1.0):  # NaN fails too
-            raise ValueError(f"condition_grad_scale must be a number in [0, 1], got "
-                             f"{self.condition_grad_scale!r}")
         if self.attention not in ATTENTIONS:
             raise ValueError(f"attention must be one of {ATTENTIONS}, got {self.attention!r}")
         if self.refinement not in REFINEMENTS:
@@ -230,8 +185,8 @@ class StereoOutputs:
 
     disp_init: jax.Array  # [K, B, H, W] initial disparities (K = model.scales), px, k=0 coarsest
     confidence: tuple  # K arrays [B, H/2^(s+1), W/2^(s+1)]: peak probability per scale
-    condition: jax.Array  # [K, B, H/r, W/r, Cc]: Cat(C'^k, [left], [detail], [extremes],
-    # [guided - D_ini], [warp], norm(D_ini^k))
+    condition: jax.Array  # [K, B, H/r, W/r, Cc]: Cat(C'^k, [left], [detail],
+    # [guided - D_ini], norm(D_ini^k))
     saliency: Optional[jax.Array]  # [B, H/4, W/4, sap_channels]: the SAP map S of the left
     # image (None with condition="dini_only")
     guided: Optional[jax.Array] = None  # [K, B, H, W] px: the initial maps through guided
@@ -306,7 +261,6 @@ class StereoDiffuer(nn.Module):
         parts, s = [], None
         if c.condition == "dini_and_cprime" and c.refinement != "none":
             feat = l4[:B] if c.sap_input == "l4" else gl
-            feat = scale_gradient(feat, c.condition_grad_scale)
             if c.attention == "sap":
                 s = self.sap(feat)  # [B, H/4, W/4, C]
             elif c.attention == "none":
@@ -316,15 +270,13 @@ class StereoDiffuer(nn.Module):
             h4, w4 = s.shape[1], s.shape[2]
             # One cross-attention call for the three confidence maps (scales stacked on batch).
             conf_q = jnp.concatenate([resize_map(p, h4, w4) for p in conf], axis=0)
-            conf_q = scale_gradient(conf_q, c.condition_grad_scale)
             s_rep = jnp.concatenate([s] * K, axis=0)
             cprime = self.cross_attention(s_rep, conf_q)  # [K B, h4, w4, cond]
             if self.cond_layer_norm is not None:
                 cprime = self.cond_layer_norm(cprime.astype(jnp.float32))
             cprime = cprime.astype(jnp.float32)  # the condition is float32 (small; see denoise)
             parts.append(resize_map(cprime, hr, wr).reshape(K, B, hr, wr, -1))
-        dini = jax.lax.stop_gradient(disp_init) if c.stop_grad_dini else disp_init
-        dini = scale_gradient(dini, c.condition_grad_scale)
+        dini = disp_init
         dnorm = normalize_disparity(dini, c.max_disp).reshape(K * B, H, W)
         dnorm = resize_map(dnorm, hr, wr).reshape(K, B, hr, wr, 1)
         if c.cond_image:
@@ -335,21 +287,9 @@ class StereoDiffuer(nn.Module):
         if c.cond_dini_detail:
             d_px = resize_map(dini.reshape(K * B, H, W), hr, wr)
             parts.append(local_detail(d_px, c.detail_radii).reshape(K, B, hr, wr, -1))
-        if c.cond_dini_extremes:
-            d_px = resize_map(dini.reshape(K * B, H, W), hr, wr)
-            parts.append(local_extremes(d_px, c.extreme_radii).reshape(K, B, hr, wr, -1))
         if c.cond_dini_guided:
-            g_px = scale_gradient(jax.lax.stop_gradient(guided) if c.stop_grad_dini else guided,
-                                  c.condition_grad_scale)
-            diff = resize_map((g_px - dini).reshape(K * B, H, W), hr, wr)
+            diff = resize_map((guided - dini).reshape(K * B, H, W), hr, wr)
             parts.append(diff.reshape(K, B, hr, wr, 1))
-        if c.cond_warp:
-            lr_ = resize_map(left.astype(jnp.float32), hr, wr)
-            rr_ = resize_map(right.astype(jnp.float32), hr, wr)
-            d_r = resize_map(jax.lax.stop_gradient(dini).reshape(K * B, H, W), hr, wr)
-            d_r = d_r.reshape(K, B, hr, wr) * (wr / W)  # px at the U-Net's width
-            warped = jax.vmap(lambda d: warp_right(rr_, d))(d_r)  # [K, B, hr, wr, 3]
-            parts.append(lr_[None] - warped)
         condition = jnp.concatenate(parts + [dnorm], axis=-1)  # norm(D_ini) stays last
         return StereoOutputs(disp_init=disp_init, confidence=tuple(conf), condition=condition,
                              saliency=s, guided=guided)
@@ -380,29 +320,12 @@ class StereoDiffuer(nn.Module):
         """y0_hat = f_theta(y^[j], j, x): y [N, h, w], j [N] int32, cond [N, h, w, Cc + 1].
 
         With `residual_y0` the U-Net predicts a correction to norm(D_ini), the condition's
-        last channel (architecture.md 1.10); the model still outputs y0_hat. With
-        target = "residual" y0 is itself a correction, so the U-Net's output is y0_hat (zero
-        at initialisation: refined = initial).
+        last channel (architecture.md 1.10); the model still outputs y0_hat.
         """
         out = self.unet(y, j, cond)
-        if self.cfg.residual_y0 and self.cfg.target == "disparity":
-            base = cond[..., -1]
-            if self.cfg.residual_base == "guided":
-                # the guided - D_ini channel (px) sits before the warp's 3 and norm(D_ini)
-                at = cond.shape[-1] - 2 - 3 * self.cfg.cond_warp
-                base = base + 2.0 * cond[..., at] / self.cfg.max_disp
-            out = base + out
+        if self.cfg.residual_y0:
+            out = cond[..., -1] + out
         return out
-
-
-def scale_gradient(x: jax.Array, scale: float) -> jax.Array:
-    """x in the forward pass, scale * (the incoming gradient) in the backward pass."""
-    if scale == 1.0:
-        return x
-    if scale == 0.0:
-        return jax.lax.stop_gradient(x)
-    held = jax.lax.stop_gradient(x)
-    return held + scale * (x - held)
 
 
 def _window(d: jax.Array, r: int, init, op) -> jax.Array:
@@ -418,62 +341,6 @@ def local_detail(d: jax.Array, radii: tuple) -> jax.Array:
     centred on each pixel, for each r (edge-replicated borders)."""
     return jnp.stack([d - _window(d, r, 0.0, jax.lax.add) / (2 * int(r) + 1) ** 2
                       for r in radii], axis=-1)
-
-
-def local_extremes(d: jax.Array, radii: tuple) -> jax.Array:
-    """d [N, h, w] -> [N, h, w, 2 len(radii)]: for each r, the maximum of d over the
-    (2r + 1)^2 window centred on each pixel minus d, then d minus the window's minimum (both
-    >= 0; edge-replicated borders)."""
-    outs = []
-    for r in radii:
-        outs += [_window(d, r, -jnp.inf, jax.lax.max) - d, d - _window(d, r, jnp.inf, jax.lax.min)]
-    return jnp.stack(outs, axis=-1)
-
-
-def warp_right(right: jax.Array, disp: jax.Array) -> jax.Array:
-    """right [B, h, w, C], disp [B, h, w] (px, >= 0) -> right sampled at (y, x - disp),
-    linear in x; columns left of the image read the first column."""
-    B, h, w, C = right.shape
-    x = jnp.arange(w, dtype=jnp.float32)[None, None, :] - disp
-    x = jnp.clip(x, 0.0, w - 1.0)
-    x0 = jnp.floor(x)
-    t = (x - x0)[..., None]
-    i0 = x0.astype(jnp.int32)
-    i1 = jnp.minimum(i0 + 1, w - 1)
-    g0 = jnp.take_along_axis(right, i0[..., None], axis=2)
-    g1 = jnp.take_along_axis(right, i1[..., None], axis=2)
-    return (1.0 - t) * g0 + t * g1
-
-
-def diffusion_target(cfg: ModelConfig, disp: jax.Array, dini: jax.Array) -> jax.Array:
-    """Disparities (px) -> the space the diffusion runs in, given the initial map (px).
-
-    "disparity" (the paper): norm(D) = 2 D / max_disp - 1, so one unit is max_disp / 2 px
-    (32 px in the small config) and a U-Net error of 0.01 is 0.3 px. "residual" (ours):
-    (D - D_ini) / residual_scale clipped to [-1, 1], so the same error is
-    0.01 residual_scale px and pure noise is close to the target's prior (most residuals
-    are near 0). D_ini enters without gradient: the initial map is trained by its own loss
-    terms, the refined terms train the refinement.
-    """
-    if cfg.target == "disparity":
-        return normalize_disparity(disp, cfg.max_disp)
-    r = (disp - jax.lax.stop_gradient(dini)) / cfg.residual_scale
-    return jnp.clip(r, -1.0, 1.0)
-
-
-def disparity_from_target(cfg: ModelConfig, y0: jax.Array, dini: jax.Array) -> jax.Array:
-    """The inverse of `diffusion_target` (without its clip): y0 and dini at one size -> px."""
-    if cfg.target == "disparity":
-        return denormalize_disparity(y0, cfg.max_disp)
-    return jax.lax.stop_gradient(dini) + cfg.residual_scale * y0
-
-
-def initial_target(cfg: ModelConfig, cond: jax.Array) -> jax.Array:
-    """The initial map in the diffusion's space at the U-Net's size, from a condition
-    [N, h, w, C]: norm(D_ini) (its last channel) or, for the residual, zeros."""
-    if cfg.target == "disparity":
-        return cond[..., -1]
-    return jnp.zeros(cond.shape[:-1], cond.dtype)
 
 
 def _init_inputs(cfg: ModelConfig, height: int, width: int, batch: int):

@@ -1,7 +1,7 @@
 """Held-out data that no config trains on, and the compact scores of a model on it.
 
 Used by the learning curves (benchmarks/learning_curve.py) and the ablation runner
-(stereodiff_jax.ablations), so both score a model on exactly the same pairs:
+(stereodiff_jax.cli.ablations), so both score a model on exactly the same pairs:
   - `synthetic`: our generator with another seed (synthetic_seed + 1), at the config's
     synthetic frame size;
   - `planes`: the second generator (`stereodiff_jax.data.synthetic_planes`), 240 x 480;
@@ -18,7 +18,7 @@ import os
 from typing import Optional
 
 REAL_ROOT = os.environ.get("STEREODIFF_REAL_ROOT") or os.path.join(
-    os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "..", "shared", "data", "real")
+    os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))), "..", "shared", "data", "real")
 RESCALED = ("real",)  # sources scored with the rescaling protocol, as means over pairs
 
 METRICS = ("epe", "bad_3px")
@@ -61,7 +61,7 @@ def summarise(report: dict, pool: str = "pooled") -> dict:
 def score(variables, config, sources: dict, *, with_sgbm: bool,
           num_steps: Optional[int] = None) -> dict:
     """{source name: summarise(report)}; `variables=None` scores SGBM alone."""
-    from stereodiff_jax import evaluation
+    from stereodiff_jax.evaluation import scoring as evaluation
 
     res = {}
     for name, src in sources.items():

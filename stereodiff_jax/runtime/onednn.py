@@ -1,7 +1,7 @@
 """Optional float32 convolutions through oneDNN on XLA:CPU (`conv3d_impl="onednn"`).
 
 XLA:CPU runs convolutions on Eigen or YNNPACK; on this project's CPU both are slower than
-oneDNN, the library PyTorch's CPU convolutions use (issue 12, benchmarks/compare_pytorch.py).
+oneDNN, the library PyTorch's CPU convolutions use (benchmarks/compare_pytorch.py).
 This module builds a small XLA FFI extension (`native/onednn_conv.cc`) against the oneDNN
 that pip installs (`pip install -e '.[onednn]'`: onednn-cpu-gomp and its headers), registers
 three custom calls (forward, input gradient, kernel gradient) and exposes `conv`, a

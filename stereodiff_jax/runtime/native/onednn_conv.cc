@@ -1,4 +1,4 @@
-// Float32 convolutions through oneDNN as XLA FFI custom calls on the CPU (stereodiff_jax.onednn).
+// Float32 convolutions through oneDNN as XLA FFI custom calls on the CPU (stereodiff_jax.runtime.onednn).
 //
 // Activations are NDHWC ([N, D, H, W, C], a 2-D conv is D = 1 with a depth-1 kernel) and
 // kernels DHWIO ([KD, KH, KW, C, O]), the layouts JAX already holds, so nothing is transposed

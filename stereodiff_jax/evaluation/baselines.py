@@ -12,7 +12,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from stereodiff_jax.geometry import check_stereo_pair
+from stereodiff_jax.data.geometry import check_stereo_pair
 
 
 def fill_holes_background(disp: np.ndarray, valid: np.ndarray) -> np.ndarray:

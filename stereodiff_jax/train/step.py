@@ -5,10 +5,9 @@ build the conditions of the refined scales, draw one schedule index and one nois
 example and per refined scale, noise the target in closed form, make ONE U-Net call on the
 stacked [K' B] batch, and minimise the six-term loss with Adam.
 
-Target: y0 = norm(clip(gt, 0, D)) (model.target = "residual": (gt - D_ini^k) / s, see
-`stereodiffuer.diffusion_target`); where gt is invalid the target is filled with the initial
-map's own value (norm(D_ini^k), or 0 for the residual) without gradient, so the forward
-process sees a dense map (those pixels are not in the loss).
+Target: y0 = norm(clip(gt, 0, D)); where gt is invalid the target is filled with the initial
+map's own value norm(D_ini^k) without gradient, so the forward process sees a dense map (those
+pixels are not in the loss).
 """
 
 from __future__ import annotations
@@ -23,21 +22,17 @@ import ml_collections
 import optax
 from flax.training import train_state
 
-from stereodiff_jax import schedule as sched_lib
-from stereodiff_jax.config_utils import model_config
-from stereodiff_jax.losses import stereodiffuer_loss, training_valid_mask
+from stereodiff_jax.diffusion import schedule as sched_lib
+from stereodiff_jax.config import model_config
+from stereodiff_jax.train.losses import stereodiffuer_loss, training_valid_mask
 from stereodiff_jax.models.cost_volume import avg_pool
 from stereodiff_jax.models.refiners import update_weights
-from stereodiff_jax.models.regression import denormalize_disparity, resize_map
-from stereodiff_jax.models.stereodiffuer import (
-    ModelConfig,
-    StereoDiffuer,
-    diffusion_target,
-    disparity_from_target,
-    init_model_variables,
-    initial_target,
+from stereodiff_jax.models.regression import (
+    denormalize_disparity,
+    normalize_disparity,
+    resize_map,
 )
-from stereodiff_jax.perturbation import perturb_disparity
+from stereodiff_jax.models.stereodiffuer import ModelConfig, StereoDiffuer, init_model_variables
 
 
 class TrainState(train_state.TrainState):
@@ -62,16 +57,8 @@ class StepSettings:
     loss_weights: tuple = (0.5, 0.7, 1.0)
     init_loss: str = "mse"
     refine_loss: str = "mse"
-    refine_edge_weight: float = 0.0
-    refine_mse_weight: float = 0.0
     ema_decay: float = 0.0
-    sampler_indices: tuple = ()
-    sampler_index_fraction: float = 0.0
-    sampler_inputs: bool = False
-    sampler_chain: bool = False
     noised: str = "target"
-    perturb: tuple = (1.0, 2, 2.0)  # ramp_max, shift_px, offset_px of noised = "perturbed"
-    perturb_initial_fraction: float = 0.0
     start: str = "noise"
     clip_y0: bool = True
     trainable: str = "all"
@@ -98,24 +85,13 @@ class StepSettings:
         for field in ("init_loss", "refine_loss"):
             if t.get(field, "mse") not in LOSSES:
                 raise ValueError(f"train.{field} must be one of {LOSSES}, got {t.get(field)!r}")
-        edge_w, mse_w = (_non_negative(t, f) for f in ("refine_edge_weight", "refine_mse_weight"))
         decay = float(t.get("ema_decay", 0.0))
         if not 0.0 <= decay < 1.0:
             raise ValueError(f"train.ema_decay must be in [0, 1), got {decay}")
         d = config.diffusion
-        frac = float(d.get("train_sampler_index_fraction", 0.0))
-        if not 0.0 <= frac <= 1.0:
-            raise ValueError(f"diffusion.train_sampler_index_fraction must be in [0, 1], got {frac}")
         noised = str(d.get("train_noised", "target"))
         if noised not in NOISED:
             raise ValueError(f"diffusion.train_noised must be one of {NOISED}, got {noised!r}")
-        perturb = _perturb_strengths(d.get("train_perturb", (1.0, 2, 2.0)))
-        pif = d.get("train_perturb_initial_fraction", 0.0)
-        if isinstance(pif, bool) or not isinstance(pif, (int, float)) or not 0.0 <= pif <= 1.0:
-            raise ValueError(f"diffusion.train_perturb_initial_fraction must be a number in "
-                             f"[0, 1], got {pif!r}")
-        sampler_idx = sched_lib.sampling_indices(int(d.num_steps), int(d.num_timesteps),
-                                                 single_step=str(d.single_step)) if frac else ()
         return cls(model=model_config(config),
                    num_timesteps=int(config.diffusion.num_timesteps),
                    cosine_s=float(config.diffusion.cosine_s),
@@ -123,50 +99,18 @@ class StepSettings:
                    loss_weights=weights,
                    init_loss=str(t.get("init_loss", "mse")),
                    refine_loss=str(t.get("refine_loss", "mse")),
-                   refine_edge_weight=edge_w,
-                   refine_mse_weight=mse_w,
                    ema_decay=decay,
-                   sampler_indices=tuple(int(j) for j in sampler_idx),
-                   sampler_index_fraction=frac,
-                   sampler_inputs=bool(d.get("train_sampler_inputs", False)),
-                   sampler_chain=bool(d.get("train_sampler_chain", False)),
-                   noised=noised, perturb=perturb, perturb_initial_fraction=float(pif),
-                   start=str(d.start), clip_y0=bool(d.clip_y0),
+                   noised=noised, start=str(d.start), clip_y0=bool(d.clip_y0),
                    trainable=_check_trainable(str(t.get("trainable", "all"))))
 
 
 LOSSES = ("mse", "smooth_l1")
 
 
-def _non_negative(t: ml_collections.ConfigDict, field: str) -> float:
-    value = t.get(field, 0.0)
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= 0:
-        raise ValueError(f"train.{field} must be a number >= 0, got {value!r}")  # NaN too
-    return float(value)
-
-
-def _perturb_strengths(value) -> tuple:
-    """diffusion.train_perturb (ramp_max in [0, 1], shift_px an integer >= 0, offset_px >= 0)
-    -> a tuple of those, or a ValueError naming the field."""
-    try:
-        ramp_max, shift_px, offset_px = value
-        ok = (0.0 <= float(ramp_max) <= 1.0 and float(offset_px) >= 0.0
-              and int(shift_px) == shift_px and int(shift_px) >= 0)
-    except (TypeError, ValueError):
-        ok = False
-    if not ok:
-        raise ValueError(f"diffusion.train_perturb must be (ramp_max in [0, 1], shift_px an "
-                         f"integer >= 0, offset_px >= 0), got {value!r}")
-    return float(ramp_max), int(shift_px), float(offset_px)
-
-
 # What the training step noises into y^[j] (diffusion.train_noised): "target" (the paper's
-# forward process, q(y^[j] | y0)), "initial" (ours: the initial map in the diffusion's
-# space, norm(D_ini) without gradient; the U-Net still predicts y0) or "perturbed" (ours:
-# the ground truth degraded the way an estimate is wrong, `perturbation.perturb_disparity`
-# with diffusion.train_perturb's strengths; diffusion.train_perturb_initial_fraction of the
-# examples take the initial map instead).
-NOISED = ("target", "initial", "perturbed")
+# forward process, q(y^[j] | y0)) or "initial" (ours: the initial map in the diffusion's
+# space, norm(D_ini) without gradient; the U-Net still predicts y0).
+NOISED = ("target", "initial")
 TRAINABLE = ("all", "refinement")
 # The refinement operators' modules: the diffusion U-Net, or the CNN / ConvGRU refiner.
 REFINEMENT_OPERATORS = ("unet", "refiner")
@@ -298,58 +242,6 @@ def normalize_images(x: jax.Array) -> jax.Array:
     return x.astype(jnp.float32) / 127.5 - 1.0
 
 
-def _sampler_input(model, variables, schedule, settings, y0, cond, idx, pos, eps):
-    """The input the sampler itself gives the U-Net at idx[pos] (ours; exposure bias).
-
-    Training's y^[j] = q_sample(y0, j, eps) holds the exact target; the sampler's holds its
-    own previous estimate. At the top index the input is the sampler's start (pure noise,
-    or norm(D_ini) noised when diffusion.start = "dini"). Below it, one reverse step is
-    emulated: from the next larger index j' (its start state if j' is the top, else
-    q_sample(y0, j', eps)) the U-Net's own y0_hat(j') (no gradient) and implied noise give
-    y^[j] = sqrt(abar_j) y0_hat + sqrt(1 - abar_j) eps_hat, as `sampler.reverse_sample` moves.
-    With `settings.sampler_chain` the whole chain runs from the start instead (n - 1 calls),
-    so every index sees exactly the input inference gives it.
-    """
-    n = idx.shape[0]
-    top = idx[n - 1]
-    kb = y0.shape[0]
-    if settings.start == "dini":
-        start = sched_lib.q_sample(schedule, jax.lax.stop_gradient(initial_target(model.cfg, cond)),
-                                   jnp.full((kb,), top, jnp.int32), eps)
-    else:
-        start = eps
-    a = lambda t: schedule.sqrt_alpha_bar[t][:, None, None]  # noqa: E731
-    b = lambda t: schedule.sqrt_one_minus_alpha_bar[t][:, None, None]  # noqa: E731
-    if settings.sampler_chain:
-        # The whole chain from the start, as `sampler.reverse_sample` runs it (n - 1 U-Net
-        # calls without gradient): the input at every index is exactly inference's.
-        desc = tuple(sorted(settings.sampler_indices, reverse=True))
-        frozen_v, frozen_c = jax.lax.stop_gradient(variables), jax.lax.stop_gradient(cond)
-        y, states = start, [start]
-        for jc, jn in zip(desc[:-1], desc[1:]):
-            jc_v, jn_v = jnp.full((kb,), jc, jnp.int32), jnp.full((kb,), jn, jnp.int32)
-            y0p = jax.lax.stop_gradient(model.apply(frozen_v, y, jc_v, frozen_c,
-                                                    method=StereoDiffuer.denoise))
-            if settings.clip_y0:
-                y0p = jnp.clip(y0p, -1.0, 1.0)
-            y = a(jn_v) * y0p + b(jn_v) * (y - a(jc_v) * y0p) / b(jc_v)
-            states.append(y)
-        states = jnp.stack(states)  # [n, kb, h, w]; states[t] is the input at desc[t]
-        return jnp.take_along_axis(states, (n - 1 - pos)[None, :, None, None], axis=0)[0]
-    j_prev = idx[jnp.minimum(pos + 1, n - 1)]
-    y_prev = jnp.where((j_prev == top)[:, None, None], start,
-                       sched_lib.q_sample(schedule, y0, j_prev, eps))
-    y0_prev = jax.lax.stop_gradient(model.apply(
-        jax.lax.stop_gradient(variables), y_prev, j_prev, jax.lax.stop_gradient(cond),
-        method=StereoDiffuer.denoise))
-    if settings.clip_y0:
-        y0_prev = jnp.clip(y0_prev, -1.0, 1.0)
-    eps_hat = (y_prev - a(j_prev) * y0_prev) / b(j_prev)
-    j = idx[pos]
-    stepped = a(j) * y0_prev + b(j) * eps_hat
-    return jnp.where((pos == n - 1)[:, None, None], start, stepped)
-
-
 def compute_loss(params, batch_stats, batch, key, settings: StepSettings, train: bool = True):
     """Forward pass and loss; returns (loss, (metrics, new_batch_stats))."""
     cfg = settings.model
@@ -375,73 +267,35 @@ def compute_loss(params, batch_stats, batch, key, settings: StepSettings, train:
         return _refiner_loss(model, variables, out, cond, gt, valid, settings, new_stats)
 
     dini = out.disp_init[jnp.asarray(ks)]  # [K', B, H, W]
-    gt_t = diffusion_target(cfg, jnp.clip(jnp.where(valid, gt, 0.0), 0.0, cfg.max_disp)[None],
-                            dini)
-    fill = jax.lax.stop_gradient(diffusion_target(cfg, dini, dini))
+    gt_t = normalize_disparity(jnp.clip(jnp.where(valid, gt, 0.0), 0.0, cfg.max_disp)[None],
+                               cfg.max_disp)
+    fill = jax.lax.stop_gradient(normalize_disparity(dini, cfg.max_disp))
     y0 = jnp.where(valid[None], gt_t, fill).reshape(kb, H, W)
     if r > 1:
         y0 = avg_pool(y0[..., None], r)[..., 0]
     cond = out.condition[jnp.asarray(ks)].reshape(kb, hr, wr, -1)
 
     schedule = sched_lib.cosine_schedule(settings.num_timesteps, settings.cosine_s)
-    kj, ke, ks_, ku = jax.random.split(key, 4)
+    kj, ke = jax.random.split(key)
     j = jax.random.randint(kj, (kb,), 0, settings.num_timesteps, dtype=jnp.int32)
     eps = jax.random.normal(ke, y0.shape, y0.dtype)
     if settings.noised == "initial":
-        # Ours (issue 7): y^[j] = sqrt(abar_j) norm(D_ini) + sqrt(1 - abar_j) eps, so at the
+        # Ours: y^[j] = sqrt(abar_j) norm(D_ini) + sqrt(1 - abar_j) eps, so at the
         # top index training sees exactly the sampler's "dini" start and at no index does y
         # hold the target. With the target noised, the U-Net learns to read the target out of
         # y at small j, and in the sampler y holds its own estimate instead (exposure bias):
         # 4 steps were worse than 1 (frozen-stereo probe, held-out EPE: initial 1.436 px;
         # target noised 1.393 after 1 step, 1.507 after 4; initial noised 1.315 / 1.312).
-        y0_in = jax.lax.stop_gradient(initial_target(cfg, cond))
-    elif settings.noised == "perturbed":
-        # Ours (issue 7): with "initial" y holds nothing the condition does not, and the
-        # U-Net learns to ignore it (the sampler's steps then do nothing). Here y holds the
-        # ground truth degraded as an estimate is wrong (the x4 upsampling ramp, edges
-        # shifted sideways, a smooth offset; random strengths per example): close to the
-        # target but never it, so the U-Net learns to improve the map it is given. Measured
-        # in the frozen-stereo probe and not adopted: like "target", it trusts y and its
-        # chain adds error (1 / 4 steps 1.403 / 1.555 px against 1.367 / 1.368 for "initial").
-        d_ini = jax.lax.stop_gradient(dini)
-        filled = jnp.where(valid[None], jnp.clip(jnp.where(valid, gt, 0.0), 0.0,
-                                                 cfg.max_disp)[None], d_ini)
-        ramp_max, shift_px, offset_px = settings.perturb
-        pert = perturb_disparity(jax.random.fold_in(key, 5), filled.reshape(kb, H, W),
-                                 ramp_max=ramp_max, shift_px=shift_px, offset_px=offset_px)
-        pert = jnp.clip(pert, 0.0, cfg.max_disp).reshape(len(ks), B, H, W)
-        y0_in = diffusion_target(cfg, pert, d_ini).reshape(kb, H, W)
-        if r > 1:
-            y0_in = avg_pool(y0_in[..., None], r)[..., 0]
-        if settings.perturb_initial_fraction > 0:
-            take_init = (jax.random.uniform(jax.random.fold_in(key, 6), (kb,))
-                         < settings.perturb_initial_fraction)
-            y0_in = jnp.where(take_init[:, None, None], initial_target(cfg, cond), y0_in)
-        y0_in = jax.lax.stop_gradient(y0_in)
+        y0_in = jax.lax.stop_gradient(cond[..., -1])
     else:
         y0_in = y0
     y_j = sched_lib.q_sample(schedule, y0_in, j, eps)
-    if settings.sampler_index_fraction > 0:
-        # With this probability an example's index is one the sampler visits (ours; the
-        # paper draws j uniformly): more of a short budget goes to the states inference sees.
-        idx = jnp.asarray(settings.sampler_indices, jnp.int32)  # ascending
-        pos = jax.random.randint(ks_, (kb,), 0, idx.shape[0])
-        on_path = jax.random.uniform(ku, (kb,)) < settings.sampler_index_fraction
-        j = jnp.where(on_path, idx[pos], j)
-        y_j = jnp.where(on_path[:, None, None], sched_lib.q_sample(schedule, y0_in, j, eps), y_j)
-        if settings.sampler_inputs:
-            y_j = jnp.where(on_path[:, None, None],
-                            _sampler_input(model, variables, schedule, settings, y0_in, cond, idx,
-                                           pos, eps), y_j)
     y0_hat = model.apply(variables, y_j, j, cond, method=StereoDiffuer.denoise)
-    d_ref = disparity_from_target(cfg, resize_map(y0_hat, H, W),
-                                  dini.reshape(kb, H, W)).reshape(len(ks), B, H, W)
+    d_ref = denormalize_disparity(resize_map(y0_hat, H, W), cfg.max_disp).reshape(len(ks), B, H, W)
 
     loss, terms = stereodiffuer_loss(out.disp_init, d_ref, gt, valid, refine_scales=ks,
                                      weights=settings.loss_weights, init_loss=settings.init_loss,
-                                     refine_loss=settings.refine_loss,
-                                     refine_edge_weight=settings.refine_edge_weight,
-                                     refine_mse_weight=settings.refine_mse_weight)
+                                     refine_loss=settings.refine_loss)
     return loss, (_metrics(loss, terms, out.disp_init, d_ref, gt, valid, ks,
                            "epe_ref_teacher_forced"), new_stats)
 
@@ -463,7 +317,7 @@ def _metrics(loss, terms, disp_init, d_ref_finest_rows, gt, valid, ks, ref_name)
 
 
 def _refiner_loss(model, variables, out, cond, gt, valid, settings, new_stats):
-    """The loss of the non-diffusion refinement operators (issue 8): the same initial terms;
+    """The loss of the non-diffusion refinement operators (the refinement-strategies table): the same initial terms;
     refined terms on the operator's output ("cnn": its one update; "convgru": every update,
     weighted gamma^(T - t) as RAFT trains its updates, since each update is an output that
     later ones build on; "none": no refined terms)."""
@@ -481,9 +335,7 @@ def _refiner_loss(model, variables, out, cond, gt, valid, settings, new_stats):
         weights = update_weights(T) if cfg.refinement == "convgru" else (1.0,)
     loss, terms = stereodiffuer_loss(out.disp_init, d_ref, gt, valid, refine_scales=ks,
                                      weights=settings.loss_weights, init_loss=settings.init_loss,
-                                     refine_loss=settings.refine_loss, update_weights=weights,
-                                     refine_edge_weight=settings.refine_edge_weight,
-                                     refine_mse_weight=settings.refine_mse_weight)
+                                     refine_loss=settings.refine_loss, update_weights=weights)
     # the last update is the operator's output
     return loss, (_metrics(loss, terms, out.disp_init, d_ref[-1], gt, valid, ks, "epe_ref"),
                   new_stats)

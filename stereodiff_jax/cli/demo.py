@@ -20,7 +20,7 @@ import json
 import os
 import time
 
-_REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+_REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
 def main(argv=None) -> dict:
@@ -30,8 +30,6 @@ def main(argv=None) -> dict:
     # the procedural noise-textured scenes
     ap.add_argument("--config", default=os.path.join(_REPO, "configs", "small_natural.py"))
     ap.add_argument("--train_steps", type=int, default=None, help="override the step budget")
-    ap.add_argument("--refine_stage_steps", type=int, default=None,
-                    help="override train.refine_stage_steps (0: one joint stage)")
     ap.add_argument("--eval_pairs", type=int, default=8, help="held-out synthetic pairs")
     ap.add_argument("--steps", type=int, default=None, help="reverse diffusion steps")
     ap.add_argument("--no_real", action="store_true",
@@ -43,23 +41,21 @@ def main(argv=None) -> dict:
 
     logging.set_verbosity(logging.WARNING)  # orbax logs every save at INFO
 
-    from stereodiff_jax import diagnostics, evaluation
-    from stereodiff_jax.config_utils import load_config
+    from stereodiff_jax.evaluation import diagnostics, scoring as evaluation
+    from stereodiff_jax.config import load_config
     from stereodiff_jax.data.datasets import BundledMiddlebury
     from stereodiff_jax.data.synthetic import SyntheticStereo
     from stereodiff_jax.data.synthetic_planes import PlanesStereo
-    from stereodiff_jax.train_loop import train_stages
+    from stereodiff_jax.train.loop import train
 
     config = load_config(args.config)
     if args.train_steps is not None:
         config.train.num_steps = args.train_steps
-    if args.refine_stage_steps is not None:
-        config.train.refine_stage_steps = args.refine_stage_steps
     os.makedirs(args.out, exist_ok=True)
     t0 = time.perf_counter()
-    result = train_stages(config, args.out)
+    result = train(config, args.out)
     train_s = time.perf_counter() - t0
-    from stereodiff_jax.train_step import inference_variables
+    from stereodiff_jax.train.step import inference_variables
 
     variables = inference_variables(result.state)
 
@@ -81,7 +77,7 @@ def main(argv=None) -> dict:
             variables, config, BundledMiddlebury(), name="middlebury_motorcycle",
             num_steps=args.steps, out_dir=figs, num_figures=1),
     }
-    from stereodiff_jax.heldout import REAL_ROOT
+    from stereodiff_jax.evaluation.heldout import REAL_ROOT
 
     if os.path.isdir(REAL_ROOT) and not args.no_real:  # the real evaluation set, when present
         from stereodiff_jax.data.datasets import RealPairs
@@ -101,14 +97,10 @@ def main(argv=None) -> dict:
         full["real"]["means_over_pairs"] = evaluation.real_summary(reports["real"])
     full["synthetic_heldout"]["refined_epe_by_steps"] = steps_cmp
     full["synthetic_heldout"]["diagnostics"] = diag
-    n2 = int(config.train.get("refine_stage_steps", 0))
-    steps_text = (f"{result.step} training steps" if not n2 else
-                  f"{int(config.train.num_steps)} joint training steps, then {result.step} "
-                  f"steps of a fresh refinement on the held stereo part,")
+    steps_text = f"{result.step} training steps"
     data_text = {"natural": "natural-statistics (photo-textured)"}.get(str(config.data.train),
                                                                          "procedural synthetic")
     full["run"] = {"config": os.path.relpath(args.config, _REPO), "train_steps": result.step,
-                   "refine_stage_steps": n2,
                    "train_seconds_this_call": train_s, "eval_seconds": eval_s,
                    "device": str(jax.devices()[0].device_kind),
                    "checkpoints": os.path.join(args.out, "checkpoints")}
@@ -136,4 +128,7 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
+    from stereodiff_jax.runtime import configure_cpu
+
+    configure_cpu()  # the package's XLA:CPU and malloc settings, before JAX starts
     main()

@@ -12,8 +12,6 @@ from typing import Optional, Sequence
 import jax
 import jax.numpy as jnp
 
-from stereodiff_jax.metrics import edge_region_masks
-
 
 def training_valid_mask(gt: jax.Array, max_disp: float, valid=None) -> jax.Array:
     """0 < gt < D (and finite, and the dataset's own mask when given)."""
@@ -28,15 +26,11 @@ def masked_mse(pred: jax.Array, gt: jax.Array, valid: jax.Array) -> jax.Array:
     return masked_loss(pred, gt, valid, "mse")
 
 
-def masked_loss(pred: jax.Array, gt: jax.Array, valid: jax.Array, kind: str = "mse",
-                pixel_weight: Optional[jax.Array] = None, mse_weight: float = 0.0) -> jax.Array:
+def masked_loss(pred: jax.Array, gt: jax.Array, valid: jax.Array, kind: str = "mse") -> jax.Array:
     """Mean over valid pixels of (e)^2 ("mse", the paper) or smooth L1 with beta = 1 px
-    ("smooth_l1": 0.5 e^2 for |e| < 1, |e| - 0.5 beyond, as PSMNet / GwcNet train), plus
-    mse_weight * e^2; 0 when no pixel is valid. With `pixel_weight` (>= 0, gt's shape) the
-    weighted mean."""
+    ("smooth_l1": 0.5 e^2 for |e| < 1, |e| - 0.5 beyond, as PSMNet / GwcNet train); 0 when
+    no pixel is valid."""
     v = valid.astype(pred.dtype)
-    if pixel_weight is not None:
-        v = v * pixel_weight.astype(pred.dtype)
     diff = jnp.where(valid, pred - jnp.where(valid, gt, 0.0), 0.0)
     if kind == "mse":
         per = diff**2
@@ -45,8 +39,6 @@ def masked_loss(pred: jax.Array, gt: jax.Array, valid: jax.Array, kind: str = "m
         per = jnp.where(a < 1.0, 0.5 * diff**2, a - 0.5)
     else:
         raise ValueError(f"loss must be 'mse' or 'smooth_l1', got {kind!r}")
-    if mse_weight:
-        per = per + mse_weight * diff**2
     # The floor only matters when no pixel counts (the sum is then 0 as well).
     return jnp.sum(v * per) / jnp.maximum(jnp.sum(v), 1e-6)
 
@@ -62,8 +54,6 @@ def stereodiffuer_loss(
     init_loss: str = "mse",
     refine_loss: str = "mse",
     update_weights: Optional[Sequence[float]] = None,
-    refine_edge_weight: float = 0.0,
-    refine_mse_weight: float = 0.0,
 ) -> tuple[jax.Array, dict]:
     """The weighted multi-scale MSE.
 
@@ -77,12 +67,6 @@ def stereodiffuer_loss(
         ("mse", the paper's, or "smooth_l1"; see `masked_loss`).
       update_weights: for refiners with several updates (ConvGRU): disp_ref is then
         [T, len(refine_scales), B, H, W] and each refined term is sum_t w_t loss(update t).
-      refine_edge_weight: w >= 0; the refined terms weight the pixels of the ground truth's
-        edge region (metrics.edge_region_masks) 1 + w and the others 1 (ours, issue 7: the
-        paper's loss is unweighted, w = 0).
-      refine_mse_weight: lambda >= 0; the refined terms' per-pixel penalty becomes
-        refine_loss(e) + lambda e^2 (ours, issue 7: smooth L1 for the small errors, a
-        growing pull on the large ones; 0 = refine_loss alone).
 
     Returns:
       (loss, {"init_k": mse, "ref_k": mse, ...}).
@@ -98,14 +82,6 @@ def stereodiffuer_loss(
                          f"update weights")
     if disp_ref.shape[1] != len(refine_scales):
         raise ValueError(f"disp_ref has {disp_ref.shape[1]} maps for scales {refine_scales}")
-    for name, value in (("refine_edge_weight", refine_edge_weight),
-                        ("refine_mse_weight", refine_mse_weight)):
-        if not value >= 0:  # NaN included
-            raise ValueError(f"{name} must be >= 0, got {value}")
-    pix_w = None
-    if refine_edge_weight:
-        edge, _ = edge_region_masks(gt, max_disp=None)
-        pix_w = 1.0 + refine_edge_weight * edge.astype(jnp.float32)
     terms = {}
     total = 0.0
     for k in range(K):
@@ -113,8 +89,7 @@ def stereodiffuer_loss(
         total = total + weights[k] * terms[f"init_{k}"]
     for row, k in enumerate(refine_scales):
         terms[f"ref_{k}"] = sum(
-            float(u) * masked_loss(disp_ref[t, row], gt, valid, refine_loss, pix_w,
-                                   refine_mse_weight)
+            float(u) * masked_loss(disp_ref[t, row], gt, valid, refine_loss)
             for t, u in enumerate(update_weights))
         total = total + weights[k] * terms[f"ref_{k}"]
     return total, terms

@@ -25,18 +25,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from stereodiff_jax import metrics
-from stereodiff_jax import schedule as sched_lib
-from stereodiff_jax.geometry import pad_to_multiple, unpad
+from stereodiff_jax.evaluation import metrics
+from stereodiff_jax.diffusion import schedule as sched_lib
+from stereodiff_jax.data.geometry import pad_to_multiple, unpad
 from stereodiff_jax.inference import SamplerSettings, prepare_pair, start_state
-from stereodiff_jax.models.regression import resize_map
-from stereodiff_jax.models.stereodiffuer import (
-    SIZE_MULTIPLE,
-    StereoDiffuer,
-    diffusion_target,
-    disparity_from_target,
-)
-from stereodiff_jax.sampler import reverse_sample
+from stereodiff_jax.models.regression import denormalize_disparity, normalize_disparity, resize_map
+from stereodiff_jax.models.stereodiffuer import SIZE_MULTIPLE, StereoDiffuer
+from stereodiff_jax.diffusion.sampler import reverse_sample
 
 TEACHER_FORCED_INDICES = (0, 88, 355, 800)
 
@@ -57,17 +52,15 @@ def _diagnose_core(variables, left, right, gt, key, *, settings: SamplerSettings
         jv = jnp.full((B,), j, jnp.int32)
         return model.apply(variables, y, jv, c, method=StereoDiffuer.denoise)
 
-    dini = out.disp_init[-1]
-
     def px(y):  # [N, hr, wr] in the diffusion's space -> [N, H, W] pixels
-        return disparity_from_target(cfg, resize_map(y, H, W), dini)
+        return denormalize_disparity(resize_map(y, H, W), cfg.max_disp)
 
     clip = (-1.0, 1.0) if settings.clip_y0 else None
     y_init = start_state(settings, schedule, cond, noise)
     final, traj = reverse_sample(lambda y, jv, c: model.apply(
         variables, y, jv, c, method=StereoDiffuer.denoise), schedule, settings.indices, y_init,
         cond, clip_y0=clip, return_all=True)
-    gt_n = resize_map(diffusion_target(cfg, jnp.clip(gt, 0.0, cfg.max_disp), dini), hr, wr)
+    gt_n = resize_map(normalize_disparity(jnp.clip(gt, 0.0, cfg.max_disp), cfg.max_disp), hr, wr)
     tf, sens = [], []
     for j in tf_indices:
         y_j = sched_lib.q_sample(schedule, gt_n, jnp.full((B,), j, jnp.int32), noise)

@@ -22,6 +22,9 @@ import ml_collections
 import numpy as np
 import orbax.checkpoint as ocp
 
+from stereodiff_jax.config import drop_removed_options
+from stereodiff_jax.train import weights
+
 COMPATIBILITY_SECTIONS = ("model", "diffusion")
 # Fields that may differ between the run that wrote a checkpoint and the one reading it.
 RUNTIME_FIELDS = {("model", "conv3d_impl"), ("model", "conv2d_impl"), ("model", "remat"),
@@ -35,9 +38,8 @@ RUNTIME_FIELDS = {("model", "conv3d_impl"), ("model", "conv2d_impl"), ("model", 
 # init_from checkpoint's when the refinement starts fresh (train.init_fresh).
 REFINEMENT_FIELDS = frozenset({
     "refinement", "unet_base", "unet_mults", "unet_res_blocks", "unet_groups", "time_dim",
-    "time_hidden", "residual_y0", "target", "residual_scale", "cond_image", "cond_warp",
-    "cond_dini_detail", "detail_radii", "cond_dini_extremes", "extreme_radii",
-    "cond_dini_guided", "guided_sigma_r", "guided_radius", "residual_base",
+    "time_hidden", "residual_y0", "cond_image", "cond_dini_detail", "detail_radii",
+    "cond_dini_guided", "guided_sigma_r", "guided_radius",
 })
 
 
@@ -191,10 +193,11 @@ class Checkpointer:
         if step is None:
             raise FileNotFoundError(f"no checkpoint in {self.directory}")
         try:
-            return self.manager.restore(step, args=ocp.args.Composite(
+            saved = self.manager.restore(step, args=ocp.args.Composite(
                 config=ocp.args.JsonRestore())).config
         except Exception as e:
             raise self._unreadable(step, e) from e
+        return drop_removed_options(saved, f"checkpoint {self.directory}/{step}")
 
     def restore(self, abstract_state: Any, config: ml_collections.ConfigDict,
                 step: Optional[int] = None, *, with_data: bool = True):
@@ -244,7 +247,7 @@ def _iterator_state(data: Optional[dict], where: str) -> Optional[str]:
 
 
 def _abstract_train_state(config: ml_collections.ConfigDict, sharding=None):
-    from stereodiff_jax import train_step as step_lib
+    from stereodiff_jax.train import step as step_lib
 
     abstract = jax.eval_shape(lambda k: step_lib.create_train_state(config, k),
                               jax.random.PRNGKey(0))
@@ -262,14 +265,12 @@ def restore_variables(checkpoint_dir: str, step: Optional[int] = None, *,
 
     `checkpoint_dir` is the folder holding the numbered steps (a run's `<workdir>/checkpoints`),
     a run's workdir, one step's folder (`.../checkpoints/400`), or a weights folder written
-    by `stereodiff_jax.weights.save_weights`. An unreadable step raises
+    by `stereodiff_jax.train.weights.save_weights`. An unreadable step raises
     `CheckpointReadError` naming the folder and the step; with `fallback=True` the newest
     earlier step that reads is used instead (and said on stderr).
     """
     d = os.path.abspath(checkpoint_dir)
-    from stereodiff_jax import weights
-
-    if weights.is_weights_folder(d):  # shipped inference weights (stereodiff_jax.weights)
+    if weights.is_weights_folder(d):  # shipped inference weights (stereodiff_jax.train.weights)
         return weights.load_weights(d)
     if not os.path.exists(d):
         raise FileNotFoundError(f"checkpoint folder {d} does not exist")
@@ -316,6 +317,6 @@ def restore_variables(checkpoint_dir: str, step: Optional[int] = None, *,
             raise first_error
     finally:
         ck.close()
-    from stereodiff_jax.train_step import inference_variables
+    from stereodiff_jax.train.step import inference_variables
 
     return inference_variables(state), config

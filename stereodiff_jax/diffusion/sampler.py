@@ -23,7 +23,7 @@ from typing import Any, Callable, Optional, Sequence
 import jax
 import jax.numpy as jnp
 
-from stereodiff_jax.schedule import Schedule, validate_indices
+from stereodiff_jax.diffusion.schedule import Schedule, validate_indices
 
 DenoiseFn = Callable[[jax.Array, jax.Array, Any], jax.Array]
 

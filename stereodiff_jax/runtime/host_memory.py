@@ -1,4 +1,4 @@
-"""glibc malloc settings the package applies when it is imported (before JAX creates a backend).
+"""glibc malloc settings that `runtime.configure_cpu()` applies (before JAX creates a backend).
 
 XLA:CPU allocates every program's temporary buffer (and its outputs) afresh for each call, with
 `posix_memalign` on one of its worker threads. glibc serves a thread's request from that
@@ -6,7 +6,7 @@ thread's own arena, and an arena's heap holds at most 64 MiB, so anything bigger
 `mmap` that `free` unmaps again: every call of a program with a large temp buffer faults all
 of its pages in, zero-filled by the kernel, one 4 KiB page at a time. The small config's
 stereo-part training step (batch 2, 128 x 256) has a 207 MiB temp buffer: 53,000 page faults
-and about 0.2 s of system time per call, against 0.9-1.3 s of wall time (issue 12; measured
+and about 0.2 s of system time per call, against 0.9-1.3 s of wall time (measured
 with `resource.getrusage` around the compiled step, and traced to this `mmap` with gdb).
 
 Three settings, through `mallopt`, keep that memory in the process instead:
@@ -83,16 +83,16 @@ def _top_level_modules() -> list:
 
 def apply_defaults(environ=os.environ) -> dict:
     """Sets the three malloc options unless `skip_reason`; returns what was set (also kept
-    in `applied`). Call it before the first JAX computation, as the package's import does."""
+    in `applied`). Call it before the first JAX computation, as the command-line tools do."""
     if applied or skip_reason(environ) is not None:
         return dict(applied)
-    from stereodiff_jax.xla_flags import _backend_exists
+    from stereodiff_jax.runtime.xla_flags import _backend_exists
 
     if _backend_exists():
-        warnings.warn("stereodiff_jax was imported after JAX created its backend, so its "
-                      "malloc settings (stereodiff_jax/host_memory.py) are not applied: "
-                      "XLA:CPU's large buffers are mapped and faulted in on every call; "
-                      "import stereodiff_jax before the first JAX computation", stacklevel=3)
+        warnings.warn("stereodiff_jax.runtime.configure_cpu() was called after JAX created "
+                      "its backend, so its malloc settings (stereodiff_jax/runtime/host_memory.py) "
+                      "are not applied: XLA:CPU's large buffers are mapped and faulted in on "
+                      "every call; call it before the first JAX computation", stacklevel=3)
         return {}
     try:
         import ctypes

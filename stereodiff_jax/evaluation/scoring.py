@@ -21,7 +21,8 @@ from typing import Optional, Sequence
 import jax
 import numpy as np
 
-from stereodiff_jax import baselines, inference, metrics, viz
+from stereodiff_jax.evaluation import baselines, metrics, viz
+from stereodiff_jax import inference
 
 METHODS = ("initial", "refined", "sgbm")
 BOUNDED_SOURCES = ("sceneflow", "synthetic", "planes")
@@ -144,7 +145,7 @@ def evaluate_source(variables, config, source, *, name: str, num_steps: Optional
     K = int(uncertainty_samples)
     unc = None
     if K > 0:
-        from stereodiff_jax.uncertainty import UncertaintyAccumulator
+        from stereodiff_jax.evaluation.uncertainty import UncertaintyAccumulator
 
         unc = UncertaintyAccumulator()
     pairs = range(n)

@@ -7,13 +7,12 @@ ship a model only the variables are needed. The folder written here holds the pa
 was trained on, steps, the command). `checkpoint.restore_variables` reads such a folder as
 well as a training checkpoint, so `evaluate.py --checkpoint weights/small_synthetic` works.
 
-    python -m stereodiff_jax.weights --checkpoint runs/curve_long --out weights/small_synthetic \
+    python -m stereodiff_jax.cli.weights --checkpoint runs/curve_long --out weights/small_synthetic \
         --info "trained_on=procedural synthetic pairs (configs/small.py)"
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 from typing import Optional
@@ -62,13 +61,13 @@ def load_weights(path: str):
     The arrays are checked against the variable tree the saved config builds: a missing,
     extra or mis-shaped array is an error naming it.
     """
-    from stereodiff_jax.config_utils import model_config
+    from stereodiff_jax.config import drop_removed_options, model_config
     from stereodiff_jax.models.stereodiffuer import abstract_variables
 
     wfile = os.path.join(path, WEIGHTS_FILE)
     try:
         with open(os.path.join(path, CONFIG_FILE)) as f:
-            config = ml_collections.ConfigDict(json.load(f))
+            config = ml_collections.ConfigDict(drop_removed_options(json.load(f), path))
         data = np.load(wfile)
     except (OSError, ValueError) as e:
         raise ValueError(f"cannot read the weights folder {path}: {e}") from e
@@ -88,30 +87,3 @@ def load_weights(path: str):
                              f"network needs {tuple(leaf.shape)}")
     variables = jax.tree_util.tree_unflatten(treedef, [data[k] for k in keys])
     return variables, config
-
-
-def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--checkpoint", required=True, help="a training checkpoint (workdir)")
-    ap.add_argument("--out", required=True)
-    ap.add_argument("--step", type=int, default=None)
-    ap.add_argument("--info", action="append", default=[], metavar="KEY=VALUE")
-    args = ap.parse_args(argv)
-    from stereodiff_jax.checkpoint import Checkpointer, restore_variables
-
-    variables, config = restore_variables(args.checkpoint, args.step)
-    d = os.path.abspath(args.checkpoint)
-    d = os.path.join(d, "checkpoints") if os.path.isdir(os.path.join(d, "checkpoints")) else d
-    ck = Checkpointer(d, async_save=False)
-    step = args.step if args.step is not None else ck.latest_step()
-    ck.close()
-    info = dict(kv.partition("=")[::2] for kv in args.info)
-    info.update(step=int(step), source_checkpoint=os.path.relpath(d),
-                ema=bool(float(config.train.get("ema_decay", 0.0)) > 0))
-    save_weights(variables, config, args.out, info)
-    print(f"wrote {args.out} (step {step})")
-
-
-if __name__ == "__main__":
-    main()

@@ -29,7 +29,7 @@ import ml_collections
 import numpy as np
 from jax._src.ad_checkpoint import saved_residuals
 
-from stereodiff_jax import train_step as step_lib
+from stereodiff_jax.train import step as step_lib
 
 GB = 1e9
 

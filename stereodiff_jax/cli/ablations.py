@@ -1,11 +1,11 @@
 """The paper's ablation tables, one config switch per row, trained and scored by one command.
 
-    python -m stereodiff_jax.ablations --table all --recipe configs/small.py \
+    python -m stereodiff_jax.cli.ablations --table all --recipe configs/small.py \
         --out runs/ablations --seeds 0,1 [--train_steps N] [--only ROW,ROW]
 
 Every row of a table is the recipe plus that row's overrides, trained with the same seed(s),
 data order and budget (the recipe's `train.num_steps`, or `--train_steps`), then scored on
-the same held-out data (`stereodiff_jax.heldout`: held-out synthetic pairs and the real
+the same held-out data (`stereodiff_jax.evaluation.heldout`: held-out synthetic pairs and the real
 Motorcycle pair; OpenCV SGBM is scored once as a reference and kept apart from the rows).
 Rows with the same overrides are one run shared by every table that has them (the full
 model is in all five). Resumable: a finished row's `result.json` is reused, an unfinished
@@ -95,7 +95,7 @@ TABLES = {
     )),
 }
 TABLE_NAMES = tuple(TABLES)
-# What a row is scored on: the held-out sets of `stereodiff_jax.heldout`.
+# What a row is scored on: the held-out sets of `stereodiff_jax.evaluation.heldout`.
 DATASETS = ("synthetic", "motorcycle")
 SCORES = ("all_epe", "all_bad_3px", "edge_epe", "non_edge_epe")
 
@@ -175,10 +175,10 @@ def run_row(recipe: str, overrides: tuple, seed: int, train_steps: Optional[int]
             sources: dict, eval_steps: Sequence[int], set_: Sequence[tuple] = ()) -> dict:
     """Trains one row (or resumes it) and scores it at each reverse-step count in
     `eval_steps`; the result is cached in OUT/rows/<row_id>/result.json."""
-    from stereodiff_jax.config_utils import apply_overrides, config_to_json, load_config
-    from stereodiff_jax.heldout import score
-    from stereodiff_jax.train_loop import train
-    from stereodiff_jax.train_step import inference_variables
+    from stereodiff_jax.config import apply_overrides, config_to_json, load_config
+    from stereodiff_jax.evaluation.heldout import score
+    from stereodiff_jax.train.loop import train
+    from stereodiff_jax.train.step import inference_variables
 
     config = load_config(recipe)
     apply_overrides(config, tuple(set_))
@@ -348,8 +348,8 @@ def main(argv=None) -> dict:
     from absl import logging
 
     logging.set_verbosity(logging.WARNING)
-    from stereodiff_jax.config_utils import apply_overrides, load_config, parse_overrides
-    from stereodiff_jax.heldout import held_out_sources, score
+    from stereodiff_jax.config import apply_overrides, load_config, parse_overrides
+    from stereodiff_jax.evaluation.heldout import held_out_sources, score
 
     seeds = [int(s) for s in args.seeds.split(",") if s != ""]
     set_ = parse_overrides(args.set)
@@ -418,4 +418,7 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
+    from stereodiff_jax.runtime import configure_cpu
+
+    configure_cpu()  # the package's XLA:CPU and malloc settings, before JAX starts
     main()

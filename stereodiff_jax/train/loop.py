@@ -22,7 +22,6 @@ checkpoint step, so a non-finite state is never saved. A failing save stops the 
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import json
 import os
@@ -36,8 +35,8 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from stereodiff_jax import train_step as step_lib
-from stereodiff_jax.checkpoint import (
+from stereodiff_jax.train import step as step_lib
+from stereodiff_jax.train.checkpoint import (
     REFINEMENT_FIELDS,
     Checkpointer,
     CheckpointSaveError,
@@ -215,7 +214,8 @@ def _track_finite(ok, first_bad, finite, step):
 
 def validate(state, config, source, max_pairs: int) -> dict:
     """EPE of the initial and refined maps on the first `max_pairs` pairs (predict path)."""
-    from stereodiff_jax import inference, metrics
+    from stereodiff_jax import inference
+    from stereodiff_jax.evaluation import metrics
 
     variables = step_lib.inference_variables(state)
     acc_i, acc_r = metrics.ErrorAccumulator(), metrics.ErrorAccumulator()
@@ -232,63 +232,6 @@ def validate(state, config, source, max_pairs: int) -> dict:
 
 
 CRASH_ENV = "STEREODIFF_CRASH_AFTER_STEP"
-
-
-STAGE1_DIR = "stage1"
-
-
-def stage_configs(config: ml_collections.ConfigDict, workdir: str) -> list:
-    """The runs that `train.refine_stage_steps` asks for, as [(config, workdir)].
-
-    0 (the paper): one run, `config` in `workdir`. N > 0 (ours, issue 7): stage 1 trains
-    `config` as given (jointly) in <workdir>/stage1; stage 2 then trains a fresh refinement
-    operator for N steps on stage 1's final (EMA) weights with the stereo part held
-    (train.init_from = stage 1, train.init_fresh = the operator, train.trainable =
-    "refinement", its own warm-up and decay over the N steps), in `workdir` itself, so that
-    `evaluate.py --checkpoint <workdir>` reads the final model.
-    """
-    t = config.train
-    n = int(t.get("refine_stage_steps", 0))
-    if n < 0:
-        raise ValueError(f"train.refine_stage_steps must be >= 0, got {n}")
-    if n == 0:
-        return [(config, workdir)]
-    refinement = str(config.model.get("refinement", "diffusion"))
-    if refinement == "none":
-        raise ValueError("train.refine_stage_steps needs a refinement operator; "
-                         "model.refinement is 'none'")
-    if t.init_from:
-        raise ValueError("train.refine_stage_steps starts stage 2 from stage 1; it cannot be "
-                         f"combined with train.init_from ({t.init_from!r})")
-    first = copy.deepcopy(config)
-    first.train.refine_stage_steps = 0
-    second = copy.deepcopy(first)
-    s = second.train
-    s.num_steps = n
-    s.init_from = os.path.join(workdir, STAGE1_DIR)
-    s.init_fresh = ("unet" if refinement == "diffusion" else "refiner",)
-    s.trainable = "refinement"
-    if int(s.get("warmup_steps", 0)) >= n:
-        s.warmup_steps = max(n // 10, 0)
-    return [(first, os.path.join(workdir, STAGE1_DIR)), (second, workdir)]
-
-
-def train_stages(config: ml_collections.ConfigDict, workdir: str, **kw) -> RunResult:
-    """`train` over `stage_configs(config, workdir)`; returns the last stage's result. Each
-    stage resumes (or, when finished, skips) on its own, so a killed run continues."""
-    stages = stage_configs(config, workdir)
-    if (len(stages) > 1 and os.path.isdir(os.path.join(workdir, "checkpoints"))
-            and not os.path.isdir(stages[0][1])):
-        raise ValueError(f"{workdir} holds a one-stage run's checkpoints and no {STAGE1_DIR}/: "
-                         f"train.refine_stage_steps would resume them as stage 2; use a new "
-                         f"--workdir")
-    result = None
-    for i, (cfg, wd) in enumerate(stages):
-        if len(stages) > 1 and jax.process_index() == 0:
-            what = "stage 2 (fresh refinement, stereo part held)" if i else "stage 1 (joint)"
-            print(f"{what}: {int(cfg.train.num_steps)} steps in {wd}", flush=True)
-        result = train(cfg, wd, **kw)
-    return result
 
 
 def train(config: ml_collections.ConfigDict, workdir: str, *, progress: bool = True,

@@ -59,7 +59,57 @@ def load_config(path: str) -> ml_collections.ConfigDict:
     spec.loader.exec_module(module)
     if not hasattr(module, "get_config"):
         raise ValueError(f"config file {path} defines no get_config()")
-    return module.get_config()
+    config = module.get_config()
+    kept = drop_removed_options(config.to_dict(), f"config file {path}")
+    for section, fields in config.items():
+        if isinstance(fields, ml_collections.ConfigDict):
+            for field in [f for f in fields if f not in kept[section]]:
+                del fields[field]
+    return config
+
+
+# Options that were measured, not adopted and then removed from the code (each is described,
+# with what it measured, in docs/experiments.md; commit 4385027 is the last that has them).
+# A config, checkpoint or weights folder written before still reads when it holds the value
+# that is the code's behaviour now; any other value is refused by name. `ANY`: the option
+# only parametrised a removed one, so every value reads.
+ANY = object()
+REMOVED_OPTIONS = {
+    ("model", "cond_warp"): False,
+    ("model", "cond_dini_extremes"): False,
+    ("model", "extreme_radii"): ANY,
+    ("model", "residual_base"): "initial",
+    ("model", "target"): "disparity",
+    ("model", "residual_scale"): ANY,
+    ("model", "stop_grad_dini"): False,
+    ("model", "condition_grad_scale"): 1.0,
+    ("diffusion", "train_sampler_index_fraction"): 0.0,
+    ("diffusion", "train_sampler_inputs"): False,
+    ("diffusion", "train_sampler_chain"): False,
+    ("diffusion", "train_perturb"): ANY,
+    ("diffusion", "train_perturb_initial_fraction"): 0.0,
+    ("train", "refine_edge_weight"): 0.0,
+    ("train", "refine_mse_weight"): 0.0,
+    ("train", "refine_stage_steps"): 0,
+}
+REMOVED_IN = "4385027"
+
+
+def drop_removed_options(config: dict, where: str) -> dict:
+    """A config as a dict, without the removed options it names at the kept behaviour's value
+    (a copy); a removed option at another value raises ValueError naming it and `where`."""
+    out = {k: (dict(v) if isinstance(v, dict) else v) for k, v in config.items()}
+    for (section, field), keep in REMOVED_OPTIONS.items():
+        sec = out.get(section)
+        if not isinstance(sec, dict) or field not in sec:
+            continue
+        value = sec.pop(field)
+        if keep is not ANY and value != keep:
+            raise ValueError(
+                f"{where}: {section}.{field} = {value!r} is an option that was removed from "
+                f"stereodiff-jax (only {keep!r}, the behaviour kept, reads); commit "
+                f"{REMOVED_IN} is the last that has it (docs/experiments.md)")
+    return out
 
 
 def model_config(config: ml_collections.ConfigDict) -> ModelConfig:

@@ -1,4 +1,4 @@
-"""XLA:CPU settings the package applies when it is imported (before JAX creates a backend).
+"""XLA:CPU flags that `runtime.configure_cpu()` applies (before JAX creates a backend).
 
 On XLA:CPU (jaxlib 0.10.2) convolutions go to YNNPACK by default. On this project's CPU
 (benchmarks/compare_pytorch.py and shared/reference/cpu-performance.md), for the depth-stacked
@@ -27,7 +27,7 @@ def apply_defaults(environ=os.environ) -> list:
     """Adds the package's XLA:CPU flags to XLA_FLAGS unless already set; returns those added.
 
     Effective only before the first JAX computation creates the CPU backend (XLA reads
-    XLA_FLAGS once); importing stereodiff_jax first, as train.py / evaluate.py do, does that.
+    XLA_FLAGS once); the command-line tools call it (through `configure_cpu`) first.
     """
     if environ.get(DISABLE_ENV, "1") == "0":
         return []
@@ -36,10 +36,10 @@ def apply_defaults(environ=os.environ) -> list:
     if added:
         environ["XLA_FLAGS"] = " ".join([flags] + added).strip()
         if environ is os.environ and _backend_exists():
-            warnings.warn("stereodiff_jax was imported after JAX created its backend, so its "
-                          f"XLA:CPU flags ({' '.join(added)}) do not apply in this process; "
-                          "import stereodiff_jax before the first JAX computation "
-                          "(see stereodiff_jax/xla_flags.py)", stacklevel=3)
+            warnings.warn("stereodiff_jax.runtime.configure_cpu() was called after JAX created "
+                          f"its backend, so its XLA:CPU flags ({' '.join(added)}) do not apply "
+                          "in this process; call it before the first JAX computation "
+                          "(see stereodiff_jax/runtime/xla_flags.py)", stacklevel=3)
     return added
 
 

@@ -1,0 +1,1 @@
+"""The diffusion: noise schedule, reverse sampler and the training input's degradations."""

@@ -1,0 +1,1 @@
+"""Scoring: metrics, benchmark evaluation, diagnostics, uncertainty, baselines, figures."""

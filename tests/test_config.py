@@ -1,0 +1,48 @@
+"""Config files and options removed from the code: what still reads and what is refused."""
+
+import json
+import os
+
+import pytest
+
+from stereodiff_jax.config import REMOVED_OPTIONS, drop_removed_options, load_config
+from stereodiff_jax.train.weights import load_weights
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def test_removed_options_read_at_the_kept_value_and_are_refused_at_another():
+    old = {"model": {"max_disp": 64, "cond_warp": False, "target": "disparity",
+                     "residual_scale": 8.0},
+           "diffusion": {"train_perturb": [1.0, 2, 2.0], "train_sampler_chain": False},
+           "train": {"refine_stage_steps": 0, "batch_size": 2}}
+    kept = drop_removed_options(old, "old.json")
+    assert kept == {"model": {"max_disp": 64}, "diffusion": {}, "train": {"batch_size": 2}}
+    assert "cond_warp" in old["model"]  # the input is not changed
+    for (section, field), value in [(("model", "cond_warp"), True),
+                                    (("model", "target"), "residual"),
+                                    (("train", "refine_stage_steps"), 100),
+                                    (("diffusion", "train_sampler_index_fraction"), 0.5)]:
+        bad = {section: {field: value}}
+        with pytest.raises(ValueError, match=rf"old\.json: {section}\.{field} = .* removed"):
+            drop_removed_options(bad, "old.json")
+    # no option that is still in the default config is on the removed list
+    defaults = load_config(os.path.join(REPO, "configs", "default.py"))
+    assert not [k for k in REMOVED_OPTIONS if k[1] in defaults[k[0]]]
+
+
+def test_a_weights_folder_and_a_config_file_that_name_removed_options(tmp_path):
+    # weights written before the removal (their config.json has every option) load
+    with open(os.path.join(REPO, "weights", "small_real", "config.json")) as f:
+        saved = json.load(f)
+    assert saved["model"]["cond_warp"] is False and "train_sampler_chain" in saved["diffusion"]
+    _, config = load_weights(os.path.join(REPO, "weights", "small_real"))
+    assert "cond_warp" not in config.model
+    # a user's config file that sets a removed option at its kept value reads, else refused
+    cfg = tmp_path / "mine.py"
+    cfg.write_text("from configs import smoke\n\ndef get_config():\n    c = smoke.get_config()\n"
+                   "    c.model.cond_warp = False\n    return c\n")
+    assert "cond_warp" not in load_config(str(cfg)).model
+    cfg.write_text(cfg.read_text().replace("cond_warp = False", "cond_warp = True"))
+    with pytest.raises(ValueError, match="mine.py: model.cond_warp = True is an option"):
+        load_config(str(cfg))
