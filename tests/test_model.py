@@ -47,7 +47,9 @@ def batch():
 
 @pytest.fixture(scope="module")
 def fit(config, batch):
-    """40 Adam steps on one fixed pair through a step that may be traced only once."""
+    """40 Adam steps on one fixed pair through a step that may be traced only once:
+    (state, losses, last metrics, the parameters before and after step MOVED_STEP on the
+    host)."""
     config = config.copy_and_resolve_references()
     config.train.num_steps = 40  # the cosine schedule spans the fixture's 40 steps
     settings = step_lib.StepSettings.from_config(config)
@@ -57,12 +59,17 @@ def fit(config, batch):
         return step_lib.train_step(state, batch, key, settings=settings)
 
     step = jax.jit(chex.assert_max_traces(step_fn, n=1), donate_argnums=(0,))
-    losses = []
+    losses, around = [], []
     key = jax.random.PRNGKey(1)
-    for _ in range(40):
+    for i in range(40):
+        if i in (MOVED_STEP, MOVED_STEP + 1):  # (the step donates its input's buffers)
+            around.append(jax.tree_util.tree_map(np.asarray, state.params))
         state, m = step(state, batch, key)
         losses.append(float(m["loss"]))
-    return state, losses, m
+    return state, losses, m, tuple(around)
+
+
+MOVED_STEP = 20  # mid-schedule: the learning rate is far from its final value
 
 
 def test_outputs_have_one_structure_and_the_documented_shapes(config):
@@ -88,26 +95,28 @@ def test_outputs_have_one_structure_and_the_documented_shapes(config):
 
 
 def test_overfits_a_fixed_batch_and_compiles_once(fit):
-    _, losses, m = fit
+    _, losses, m, _ = fit
     assert np.all(np.isfinite(losses))
     # loss at the last step at least 5x below the first (measured: ~30x within 25 steps)
     assert losses[-1] * 5 <= losses[0], losses
     assert float(m["epe_init"]) < 4.0
 
 
-def test_gradient_reaches_every_parameter(config, batch, fit):
+def test_gradient_reaches_every_parameter(fit):
     # At initialisation the zero-initialised last U-Net conv blocks the refinement's gradient
     # by design (residual parameterisation); after a few steps every parameter must get one.
-    state, _, _ = fit
-    settings = step_lib.StepSettings.from_config(config)
-    grads = jax.jit(jax.grad(lambda p: step_lib.compute_loss(
-        p, state.batch_stats, batch, jax.random.PRNGKey(3), settings)[0]))(state.params)
-    flat = jax.tree_util.tree_flatten_with_path(grads)[0]
-    dead = [jax.tree_util.keystr(path) for path, g in flat if not np.any(np.asarray(g) != 0)]
+    # Adam moves a parameter only where its first moment is non-zero, i.e. where some step
+    # gave it a gradient: every parameter must move in the fixture's step MOVED_STEP.
+    _, _, _, (before, after) = fit
+    flat = jax.tree_util.tree_flatten_with_path(before)[0]
+    moved = jax.tree_util.tree_leaves(after)
+    dead = [jax.tree_util.keystr(path) for (path, b), a in zip(flat, moved)
+            if not np.any(a != b)]
     assert not dead, f"parameters without gradient: {dead}"
     for part in ("sap", "cross_attention", "unet", "features", "gamma0", "gamma2"):
-        norm = float(jnp.sqrt(sum(jnp.sum(g**2) for g in jax.tree_util.tree_leaves(grads[part]))))
-        assert norm > 0, part
+        change = sum(float(np.abs(a - b).sum()) for a, b in zip(
+            jax.tree_util.tree_leaves(after[part]), jax.tree_util.tree_leaves(before[part])))
+        assert change > 0, part
 
 
 def test_predict_any_size_and_residual_start(config):
@@ -136,7 +145,7 @@ def test_k_samples_one_program_one_stereo_pass(config, fit, monkeypatch):
     is the single prediction bit for bit."""
     from stereodiff_jax.models import stereodiffuer
 
-    state, _, _ = fit
+    state, _, _, _ = fit
     variables = {"params": state.params, "batch_stats": state.batch_stats}
     l, r, _ = _pair()
     one = inference.predict(variables, l, r, config=config, num_steps=2)
@@ -186,7 +195,7 @@ def test_predict_refuses_arrays_that_are_not_rgb_uint8(image, message):
 
 
 def test_predict_after_fitting_refines_toward_ground_truth(config, fit, batch):
-    state, _, _ = fit
+    state, _, _, _ = fit
     variables = {"params": state.params, "batch_stats": state.batch_stats}
     l, r, d = _pair()
     pred = inference.predict(variables, l, r, config=config, num_steps=2)
@@ -257,7 +266,7 @@ def test_refinement_listens_to_y_and_to_the_condition_after_fitting(config, fit,
     """A failure seen before: y and C' did not reach the U-Net's output. After the fixture's
     40 steps, at j = 0 (where training's y is the target itself) the output must follow y,
     and at j = 800 (y mostly noise) it must depend on C'."""
-    state, _, _ = fit
+    state, _, _, _ = fit
     f, cond, gt_n = _denoiser(config, {"params": state.params, "batch_stats": state.batch_stats},
                               batch)
     zeros = jnp.zeros_like(gt_n)

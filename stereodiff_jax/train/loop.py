@@ -270,9 +270,9 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, progress: bool = T
     ckpt = Checkpointer(os.path.join(workdir, "checkpoints"),
                         max_to_keep=int(t_cfg.keep_checkpoints))
 
-    abstract = jax.eval_shape(lambda k: step_lib.create_train_state(config, k), init_key)
+    initialiser = step_lib.lower_train_state(config, init_key)  # traced once, compiled if fresh
     abstract = jax.tree_util.tree_map(
-        lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=repl), abstract)
+        lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=repl), initialiser.out_info)
     data_state = None
     start = ckpt.latest_step()
     if start is not None:
@@ -281,7 +281,7 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, progress: bool = T
             print(f"resuming from {ckpt.directory}/{start}", flush=True)
     else:
         start = 0
-        state = jax.device_put(step_lib.create_train_state(config, init_key), repl)
+        state = jax.device_put(initialiser.compile()(init_key), repl)
         if t_cfg.init_from:
             fresh = tuple(str(k) for k in t_cfg.get("init_fresh", ()))
             variables, saved = restore_variables(t_cfg.init_from)

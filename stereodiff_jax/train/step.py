@@ -175,6 +175,17 @@ def create_train_state(config: ml_collections.ConfigDict, key: jax.Array) -> Tra
     One compiled program: built op by op, the optimiser's zeros and the EMA's copies would
     each compile a small program per parameter shape (about 100 for the smoke config: a
     6-step run compiled 198 programs before, 93 after)."""
+    return jax.jit(_state_builder(config))(key)
+
+
+def lower_train_state(config: ml_collections.ConfigDict, key: jax.Array) -> jax.stages.Lowered:
+    """`create_train_state`'s program, traced once: `.out_info` is the state's abstract value
+    (shapes and dtypes, what a restore needs) and `.compile()(key)` the state itself, so a
+    run that may resume or start fresh traces the network's initialiser only once."""
+    return jax.jit(_state_builder(config)).lower(key)
+
+
+def _state_builder(config: ml_collections.ConfigDict):
     cfg = model_config(config)
     h, w = config.train.crop_size
     ema = float(config.train.get("ema_decay", 0.0)) > 0
@@ -193,7 +204,7 @@ def create_train_state(config: ml_collections.ConfigDict, key: jax.Array) -> Tra
         # apply_gradients is not, and the jitted step would compile twice.
         return state.replace(step=jnp.asarray(0, jnp.int32))
 
-    return jax.jit(build)(key)
+    return build
 
 
 def start_from(state: TrainState, variables: dict, fresh: tuple = ()) -> TrainState:
