@@ -92,14 +92,29 @@ def lean_smoke():
 SLOW_FILES = {
     "test_ablation_switches.py", "test_ablations.py", "test_evaluate.py", "test_export.py",
     "test_memory_and_gpu_check.py", "test_mixed_precision.py", "test_model.py",
-    "test_onednn.py", "test_stages.py", "test_train_loop.py", "test_train_step_options.py",
+    "test_onednn.py", "test_train_loop.py", "test_train_step_options.py",
 }
+
+
+# The files in order of their time in the suite, longest first (`pytest --durations=0`,
+# summed by file). `make test` hands whole files to its two workers in collection order, so
+# the longest go first and the short ones fill the gaps at the end: in alphabetical order the
+# longest file started last and one worker idled about 70 s at the end.
+LONGEST_FIRST = [
+    "test_train_loop.py", "test_model.py", "test_train_step_options.py",
+    "test_ablation_switches.py", "test_evaluate.py", "test_mixed_precision.py",
+    "test_export.py", "test_memory_and_gpu_check.py", "test_model_parts.py",
+    "test_refiners.py", "test_ablations.py", "test_onednn.py", "test_layers.py",
+    "test_host_memory.py", "test_data.py", "test_sampler.py",
+]
 
 
 def pytest_collection_modifyitems(config, items):
     for item in items:
         if item.path.name in SLOW_FILES:
             item.add_marker(pytest.mark.slow)
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: keeps the rest
 
 
 # STEREODIFF_TEST_PROFILE=FILE: one JSON line per test with the seconds this process spent

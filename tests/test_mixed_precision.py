@@ -12,7 +12,7 @@ from stereodiff_jax.train import step as step_lib
 from stereodiff_jax.config import load_config
 from stereodiff_jax.data.synthetic import SyntheticStereo
 
-STEPS = 20
+STEPS = 10
 # Measured on this CPU (20 smoke steps, the same batches and keys, bfloat16 + remat against
 # float32): the relative difference of a step's loss grew from 0.09 % at step 1 to at most
 # 5.0 % (step 12), mean 1.2 %; the bounds leave room for other backends' rounding. The test

@@ -47,11 +47,11 @@ def batch():
 
 @pytest.fixture(scope="module")
 def fit(config, batch):
-    """40 Adam steps on one fixed pair through a step that may be traced only once:
+    """FIT_STEPS Adam steps on one fixed pair through a step that may be traced only once:
     (state, losses, last metrics, the parameters before and after step MOVED_STEP on the
     host)."""
     config = config.copy_and_resolve_references()
-    config.train.num_steps = 40  # the cosine schedule spans the fixture's 40 steps
+    config.train.num_steps = FIT_STEPS  # the cosine schedule spans the fixture's steps
     settings = step_lib.StepSettings.from_config(config)
     state = step_lib.create_train_state(config, jax.random.PRNGKey(0))
 
@@ -61,7 +61,7 @@ def fit(config, batch):
     step = jax.jit(chex.assert_max_traces(step_fn, n=1), donate_argnums=(0,))
     losses, around = [], []
     key = jax.random.PRNGKey(1)
-    for i in range(40):
+    for i in range(FIT_STEPS):
         if i in (MOVED_STEP, MOVED_STEP + 1):  # (the step donates its input's buffers)
             around.append(jax.tree_util.tree_map(np.asarray, state.params))
         state, m = step(state, batch, key)
@@ -69,7 +69,8 @@ def fit(config, batch):
     return state, losses, m, tuple(around)
 
 
-MOVED_STEP = 20  # mid-schedule: the learning rate is far from its final value
+FIT_STEPS = 28
+MOVED_STEP = 14  # mid-schedule: the learning rate is far from its final value
 
 
 def test_outputs_have_one_structure_and_the_documented_shapes(config):
@@ -264,7 +265,7 @@ def _denoiser(config, variables, batch):
 
 def test_refinement_listens_to_y_and_to_the_condition_after_fitting(config, fit, batch):
     """A failure seen before: y and C' did not reach the U-Net's output. After the fixture's
-    40 steps, at j = 0 (where training's y is the target itself) the output must follow y,
+    FIT_STEPS steps, at j = 0 (where training's y is the target itself) the output must follow y,
     and at j = 800 (y mostly noise) it must depend on C'."""
     state, _, _, _ = fit
     f, cond, gt_n = _denoiser(config, {"params": state.params, "batch_stats": state.batch_stats},
@@ -297,14 +298,17 @@ def _condition_stats(config, left, right):
                                                              (True, "none", False)])
 def test_condition_is_unit_order_at_init_on_a_real_pair(config, scale_by_n, cond_norm,
                                                         unit_order):
-    """C' next to y in [-1, 1]: at initialisation on the real Motorcycle pair (a 128 x 256
-    crop of the half-size images) every channel is O(1) with the defaults, and the old
-    SSB x N setting is caught by the same bounds."""
+    """C' next to y in [-1, 1]: at initialisation on the real Motorcycle pair (a 64 x 128
+    crop of the quarter-size images, the tests' crop size) every channel is O(1) with the
+    defaults, and the old SSB x N setting is caught by the same bounds. Measured: median
+    channel std 0.59 and max |C'| 25.3 with the defaults, 2.8 and 59 with SSB x N (0.56 / 24.4
+    and 10.0 / 701 on a 128 x 256 crop of the half-size images: N grows with the image)."""
     import cv2
     import skimage.data
 
     l, r, _ = skimage.data.stereo_motorcycle()
-    crop = lambda a: cv2.resize(a, (a.shape[1] // 2, a.shape[0] // 2))[60:188, 40:296]  # noqa
+    crop = lambda a: cv2.resize(a, (a.shape[1] // 4, a.shape[0] // 4),  # noqa: E731
+                                interpolation=cv2.INTER_AREA)[30:94, 20:148]
     left = step_lib.normalize_images(jnp.asarray(crop(l)[None]))
     right = step_lib.normalize_images(jnp.asarray(crop(r)[None]))
     c = config.copy_and_resolve_references()

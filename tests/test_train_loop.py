@@ -6,6 +6,7 @@ import shutil
 import socket
 import subprocess
 import sys
+import tempfile
 
 import jax
 import jax.numpy as jnp
@@ -83,18 +84,27 @@ def _train_two_processes(workdir, cwd, crash_after=None, timeout=420):
     env = _env(JAX_NUM_CPU_DEVICES="1")
     if crash_after is not None:
         env["STEREODIFF_CRASH_AFTER_STEP"] = str(crash_after)
+    # Output to files, not pipes: a process blocked on a full pipe that nobody reads yet
+    # would hold its peer at the next collective.
+    logs = [tempfile.TemporaryFile("w+") for _ in range(2)]
     procs = [subprocess.Popen(
         [TRAIN_TOOL, "--config", "smoke", f"--workdir={workdir}", *COMMON, "--distributed",
          f"--coordinator=127.0.0.1:{port}", "--num_processes=2", f"--process_id={i}"],
-        cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        for i in range(2)]
+        cwd=cwd, env=env, stdout=log, stderr=subprocess.STDOUT, text=True)
+        for i, log in enumerate(logs)]
     try:
-        outs = [p.communicate(timeout=timeout)[0] for p in procs]
+        for p in procs:
+            p.wait(timeout=timeout)
     finally:
         for p in procs:
             if p.poll() is None:
                 p.kill()
                 p.wait()
+    outs = []
+    for log in logs:
+        log.seek(0)
+        outs.append(log.read())
+        log.close()
     return [p.returncode for p in procs], outs
 
 
@@ -311,9 +321,10 @@ def test_one_and_two_devices_give_the_same_loss_and_gradients():
                                  out_shardings=repl)(
         jax.device_put(state.params, repl), jax.device_put(state.batch_stats, repl), sharded)
     assert float(l1) == pytest.approx(float(l2), rel=1e-5)
+    # (on the host: an eager jnp reduction would compile a program per parameter shape)
     for a, b in zip(jax.tree_util.tree_leaves(g1), jax.tree_util.tree_leaves(g2)):
-        scale = float(jnp.max(jnp.abs(a))) + 1e-6
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-4 * scale, rtol=1e-4)
+        a, b = np.asarray(a), np.asarray(b)
+        np.testing.assert_allclose(a, b, atol=1e-4 * (np.abs(a).max() + 1e-6), rtol=1e-4)
     for a, b in zip(jax.tree_util.tree_leaves(s1), jax.tree_util.tree_leaves(s2)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
 
