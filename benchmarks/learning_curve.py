@@ -73,7 +73,9 @@ def plot(curve: dict, path: str) -> None:
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", required=True)
-    ap.add_argument("--minutes", type=float, required=True, help="training-time budget")
+    ap.add_argument("--minutes", type=float, required=True,
+                    help="the run's training time in minutes, counted over all its pieces (a "
+                         "resumed run continues its clock: raise --minutes to train on)")
     ap.add_argument("--workdir", required=True, help="the run's folder (checkpoints, logs)")
     ap.add_argument("--out", required=True, help="output path without extension (.json, .png)")
     ap.add_argument("--eval_every_minutes", type=float, default=3.0)
@@ -139,6 +141,10 @@ def main(argv=None) -> dict:
              "last_eval_s": curve["records"][-1]["train_minutes"] * 60 if curve["records"] else -1e9,
              "t": None}
     budget_s = args.minutes * 60.0
+    if start and clock["train_s"] >= budget_s:
+        raise SystemExit(f"{args.workdir} has trained {clock['train_s'] / 60:.1f} minutes "
+                         f"(step {start}), not less than --minutes {args.minutes:g}: raise "
+                         f"--minutes to train on")
     every_s = args.eval_every_minutes * 60.0
     ckpt_every = int(config.train.checkpoint_every_steps)
 

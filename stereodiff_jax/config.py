@@ -1,15 +1,28 @@
-"""Loading `configs/*.py` files and turning them into the typed pieces the code uses."""
+"""Loading `configs/*.py` files and turning them into the typed pieces the code uses.
+
+A ConfigDict is read here and nowhere below the entry points: `parse_run(config)` checks a
+training run's config once and returns `RunSettings` (the model, the training step, the
+optimiser, the loop and its data, the evaluation sampler), which the training loop passes
+down; `StepSettings.from_config` and `SamplerSettings.from_config` are the same parsers for
+the tools that need only one piece (evaluation, export, memory estimates).
+"""
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import json
 import os
 import sys
+from typing import TYPE_CHECKING, Optional
 
 import ml_collections
 
+from stereodiff_jax.diffusion import schedule as sched_lib
 from stereodiff_jax.models.stereodiffuer import ModelConfig
+
+if TYPE_CHECKING:
+    from stereodiff_jax.data.pipeline import Augment
 
 
 def packaged_configs_dir() -> str:
@@ -149,3 +162,208 @@ def apply_overrides(config: ml_collections.ConfigDict, overrides) -> None:
         if leaf not in node:
             raise KeyError(f"override {field}: the config has no such field")
         node[leaf] = value
+
+
+# ---------------------------------------------------------------------------------------------
+# Typed settings
+
+LOSSES = ("mse", "smooth_l1")
+# What the training step noises into y^[j] (diffusion.train_noised): "target" (the paper's
+# forward process, q(y^[j] | y0)) or "initial" (ours: the initial map in the diffusion's
+# space, norm(D_ini) without gradient; the U-Net still predicts y0).
+NOISED = ("target", "initial")
+TRAINABLE = ("all", "refinement")
+LR_SCHEDULES = ("piecewise", "cosine")
+
+
+@dataclasses.dataclass(frozen=True)
+class StepSettings:
+    """The static part of a training step (hashable)."""
+
+    model: ModelConfig
+    num_timesteps: int = 1000
+    cosine_s: float = 0.008
+    refine_scales: tuple = (0, 1, 2)
+    loss_weights: tuple = (0.5, 0.7, 1.0)
+    init_loss: str = "mse"
+    refine_loss: str = "mse"
+    ema_decay: float = 0.0
+    noised: str = "target"
+    start: str = "noise"
+    clip_y0: bool = True
+    trainable: str = "all"
+
+    @classmethod
+    def from_config(cls, config: ml_collections.ConfigDict) -> "StepSettings":
+        scales = tuple(int(k) for k in config.diffusion.train_refine_scales)
+        if not scales or any(k not in (0, 1, 2) for k in scales) or len(set(scales)) != len(scales):
+            raise ValueError(f"diffusion.train_refine_scales must be distinct values of (0, 1, 2), "
+                             f"got {scales}")
+        t = config.train
+        # With fewer pyramid scales (model.scales = K < 3) the config's indices and weights
+        # (written for three scales, 0 coarsest) are re-indexed from the finest: scale k of
+        # the three is k - (3 - K) of the K that exist; scales that do not exist are dropped.
+        n_scales = int(config.model.get("scales", 3))
+        drop = 3 - n_scales
+        scales = tuple(k - drop for k in scales if k >= drop)
+        if str(config.model.get("refinement", "diffusion")) == "none":
+            scales = ()  # the initial maps are the output: no refined loss terms
+        elif not scales:
+            raise ValueError(f"diffusion.train_refine_scales {tuple(config.diffusion.train_refine_scales)} "
+                             f"names none of the {n_scales} scales that exist (model.scales)")
+        weights = tuple(float(w) for w in t.loss_weights)[drop:]
+        for field in ("init_loss", "refine_loss"):
+            if t.get(field, "mse") not in LOSSES:
+                raise ValueError(f"train.{field} must be one of {LOSSES}, got {t.get(field)!r}")
+        decay = float(t.get("ema_decay", 0.0))
+        if not 0.0 <= decay < 1.0:
+            raise ValueError(f"train.ema_decay must be in [0, 1), got {decay}")
+        d = config.diffusion
+        noised = str(d.get("train_noised", "target"))
+        if noised not in NOISED:
+            raise ValueError(f"diffusion.train_noised must be one of {NOISED}, got {noised!r}")
+        trainable = str(t.get("trainable", "all"))
+        if trainable not in TRAINABLE:
+            raise ValueError(f"train.trainable must be one of {TRAINABLE}, got {trainable!r}")
+        return cls(model=model_config(config),
+                   num_timesteps=int(config.diffusion.num_timesteps),
+                   cosine_s=float(config.diffusion.cosine_s),
+                   refine_scales=scales,
+                   loss_weights=weights,
+                   init_loss=str(t.get("init_loss", "mse")),
+                   refine_loss=str(t.get("refine_loss", "mse")),
+                   ema_decay=decay,
+                   noised=noised, start=str(d.start), clip_y0=bool(d.clip_y0),
+                   trainable=trainable)
+
+
+@dataclasses.dataclass(frozen=True)
+class SamplerSettings:
+    """The static part of `inference.predict_padded` (hashable)."""
+
+    model: ModelConfig
+    indices: tuple
+    num_timesteps: int = 1000
+    cosine_s: float = 0.008
+    clip_y0: bool = True
+    start: str = "noise"
+
+    @classmethod
+    def from_config(cls, config: ml_collections.ConfigDict, num_steps: int) -> "SamplerSettings":
+        d = config.diffusion
+        if d.start not in ("noise", "dini"):
+            raise ValueError(f"diffusion.start must be 'noise' or 'dini', got {d.start!r}")
+        idx = sched_lib.sampling_indices(int(num_steps), int(d.num_timesteps),
+                                         single_step=str(d.single_step))
+        return cls(model=model_config(config), indices=idx, num_timesteps=int(d.num_timesteps),
+                   cosine_s=float(d.cosine_s), clip_y0=bool(d.clip_y0), start=str(d.start))
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimizerSettings:
+    """Adam and its learning-rate schedule (config.train's optimiser fields)."""
+
+    schedule: str = "piecewise"
+    learning_rate: float = 1e-3
+    num_steps: int = 1
+    warmup_steps: int = 0
+    lr_final_fraction: float = 0.0
+    steps_per_epoch: int = 1
+    lr_decay: float = 0.5
+    lr_boundaries_epochs: tuple = ()
+    adam_b1: float = 0.9
+    adam_b2: float = 0.999
+
+    @classmethod
+    def from_config(cls, config: ml_collections.ConfigDict) -> "OptimizerSettings":
+        t = config.train
+        kind = str(t.get("lr_schedule", "piecewise"))
+        if kind not in LR_SCHEDULES:
+            raise ValueError(f"train.lr_schedule must be one of {LR_SCHEDULES}, got {kind!r}")
+        out = cls(schedule=kind, learning_rate=float(t.learning_rate),
+                  num_steps=int(t.num_steps), warmup_steps=int(t.get("warmup_steps", 0)),
+                  lr_final_fraction=float(t.get("lr_final_fraction", 0.0)),
+                  steps_per_epoch=int(t.get("steps_per_epoch", 1)),
+                  lr_decay=float(t.get("lr_decay", 0.5)),
+                  lr_boundaries_epochs=tuple(int(e) for e in t.get("lr_boundaries_epochs", ())),
+                  adam_b1=float(t.adam_b1), adam_b2=float(t.adam_b2))
+        if kind == "cosine" and not 0 <= out.warmup_steps < out.num_steps:
+            raise ValueError(f"train.warmup_steps={out.warmup_steps} must be in "
+                             f"[0, num_steps={out.num_steps})")
+        return out
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopSettings:
+    """What the training loop itself reads: sizes, intervals, where it starts, its loader."""
+
+    batch_size: int
+    crop_size: tuple
+    num_steps: int
+    log_every_steps: int
+    checkpoint_every_steps: int
+    eval_every_steps: int
+    keep_checkpoints: int
+    seed: int
+    init_from: str = ""
+    init_fresh: tuple = ()
+    worker_count: int = 0
+    photometric: float = 0.0
+    augment: Optional[Augment] = None
+    val_size: int = 0
+
+    @classmethod
+    def from_config(cls, config: ml_collections.ConfigDict) -> "LoopSettings":
+        from stereodiff_jax.data.pipeline import Augment  # (grain and OpenCV: only for training)
+
+        t, d = config.train, config.data
+        photometric = float(d.get("photometric", 0.0))
+        if photometric < 0:
+            raise ValueError(f"config.data.photometric = {photometric} must be >= 0 "
+                             "(0: no photometric jitter)")
+        try:
+            aug = Augment(scale=tuple(float(v) for v in d.get("aug_scale", (0.0, 0.0))),
+                          stretch=float(d.get("aug_stretch", 0.0)),
+                          color=float(d.get("aug_color", 0.0)),
+                          noise_blur=float(d.get("aug_noise_blur", 0.0)),
+                          eraser=float(d.get("aug_eraser", 0.0)))
+        except ValueError as e:
+            raise ValueError(f"config.data: {e}") from None
+        return cls(batch_size=int(t.batch_size),
+                   crop_size=tuple(int(v) for v in t.crop_size),
+                   num_steps=int(t.num_steps),
+                   log_every_steps=int(t.log_every_steps),
+                   checkpoint_every_steps=int(t.checkpoint_every_steps),
+                   eval_every_steps=int(t.get("eval_every_steps", 0)),
+                   keep_checkpoints=int(t.keep_checkpoints),
+                   seed=int(config.seed),
+                   init_from=str(t.get("init_from", "") or ""),
+                   init_fresh=tuple(str(k) for k in t.get("init_fresh", ())),
+                   worker_count=int(d.worker_count), photometric=photometric,
+                   augment=aug if aug.spatial or aug.views else None,
+                   val_size=int(d.val_size))
+
+
+@dataclasses.dataclass(frozen=True)
+class RunSettings:
+    """A training run's config, parsed and checked once (`parse_run`). `config` is the
+    ConfigDict itself, kept as the record a checkpoint stores and compares."""
+
+    model: ModelConfig
+    step: StepSettings
+    optimizer: OptimizerSettings
+    loop: LoopSettings
+    sampler: SamplerSettings  # the evaluation's (diffusion.num_steps steps)
+    config: ml_collections.ConfigDict = dataclasses.field(compare=False, repr=False)
+
+
+def parse_run(config: ml_collections.ConfigDict) -> RunSettings:
+    """Every typed piece of a training run's config; a wrong value is refused here, naming
+    its field."""
+    step = StepSettings.from_config(config)
+    return RunSettings(model=step.model, step=step,
+                       optimizer=OptimizerSettings.from_config(config),
+                       loop=LoopSettings.from_config(config),
+                       sampler=SamplerSettings.from_config(config,
+                                                           int(config.diffusion.num_steps)),
+                       config=config)

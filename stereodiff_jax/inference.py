@@ -19,12 +19,11 @@ import ml_collections
 import numpy as np
 
 from stereodiff_jax.diffusion import schedule as sched_lib
-from stereodiff_jax.config import model_config
+from stereodiff_jax.config import SamplerSettings, model_config  # noqa: F401  (also read from here)
 from stereodiff_jax.data.geometry import check_stereo_pair, pad_to_multiple, unpad
 from stereodiff_jax.models.regression import denormalize_disparity, resize_map
 from stereodiff_jax.models.stereodiffuer import (
     SIZE_MULTIPLE,
-    ModelConfig,
     StereoDiffuer,
     init_model_variables,
 )
@@ -40,26 +39,6 @@ class Prediction:
     # [H, W] float32, px: the initial map through guided upsampling (model.cond_dini_guided),
     # the refinement's non-learned cue, scored on its own by the evaluation; else None
     guided: Optional[np.ndarray] = None
-
-
-@dataclasses.dataclass(frozen=True)
-class SamplerSettings:
-    model: ModelConfig
-    indices: tuple
-    num_timesteps: int = 1000
-    cosine_s: float = 0.008
-    clip_y0: bool = True
-    start: str = "noise"
-
-    @classmethod
-    def from_config(cls, config: ml_collections.ConfigDict, num_steps: int) -> "SamplerSettings":
-        d = config.diffusion
-        if d.start not in ("noise", "dini"):
-            raise ValueError(f"diffusion.start must be 'noise' or 'dini', got {d.start!r}")
-        idx = sched_lib.sampling_indices(int(num_steps), int(d.num_timesteps),
-                                         single_step=str(d.single_step))
-        return cls(model=model_config(config), indices=idx, num_timesteps=int(d.num_timesteps),
-                   cosine_s=float(d.cosine_s), clip_y0=bool(d.clip_y0), start=str(d.start))
 
 
 def init_variables(config: ml_collections.ConfigDict, key: jax.Array) -> dict:

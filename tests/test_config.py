@@ -46,3 +46,29 @@ def test_a_weights_folder_and_a_config_file_that_name_removed_options(tmp_path):
     cfg.write_text(cfg.read_text().replace("cond_warp = False", "cond_warp = True"))
     with pytest.raises(ValueError, match="mine.py: model.cond_warp = True is an option"):
         load_config(str(cfg))
+
+
+def test_a_run_config_is_parsed_once_into_typed_settings():
+    """parse_run: every piece the training loop reads, typed and checked; a wrong value is
+    refused by its field's name before anything is built."""
+    from stereodiff_jax.config import parse_run
+    from stereodiff_jax.models.stereodiffuer import ModelConfig
+
+    c = load_config(os.path.join(REPO, "configs", "small_natural.py"))
+    run = parse_run(c)
+    assert isinstance(run.model, ModelConfig) and run.step.model == run.model
+    assert run.model.max_disp == c.model.max_disp and run.loop.crop_size == tuple(c.train.crop_size)
+    assert run.loop.batch_size == c.train.batch_size and run.loop.seed == c.seed
+    assert run.optimizer.learning_rate == c.train.learning_rate
+    assert len(run.sampler.indices) == c.diffusion.num_steps
+    assert run.loop.augment is not None and run.loop.augment.color == c.data.aug_color
+    hash(run.step), hash(run.sampler), hash(run.optimizer)  # static jit arguments
+    for field, value, message in (("train.trainable", "some", "train.trainable"),
+                                  ("data.photometric", -1.0, "data.photometric"),
+                                  ("train.lr_schedule", "linear", "train.lr_schedule"),
+                                  ("diffusion.start", "zeros", "diffusion.start")):
+        bad = c.copy_and_resolve_references()
+        section, name = field.split(".")
+        bad[section][name] = value
+        with pytest.raises(ValueError, match=message):
+            parse_run(bad)

@@ -224,11 +224,12 @@ def test_failing_save_stops_with_a_clear_error_and_keeps_the_last_checkpoint(ful
     shutil.copytree(full, work)
     shutil.rmtree(work / "checkpoints" / "6")  # resumes at 4; the save at 6 must fail
     _make_read_only(work / "checkpoints")
-    try:
-        r = _train_cli(work)
+    try:  # with other training data: the saved loader position belongs to the old source
+        r = _train_cli(work, "--config.data.synthetic_size=15")
     finally:
         _undo_read_only(work / "checkpoints")
     assert r.returncode != 0
+    assert "the training data changed since checkpoint 4" in r.stdout, r.stdout[-1500:]
     tail = r.stderr[-1500:]
     assert "CheckpointSaveError" in tail and "could not write checkpoint step 6" in tail, tail
     assert "last complete checkpoint is step 4" in tail, tail

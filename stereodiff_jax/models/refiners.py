@@ -23,7 +23,6 @@ from __future__ import annotations
 from typing import Any
 
 import flax.linen as nn
-import jax
 import jax.numpy as jnp
 
 REFINEMENTS = ("diffusion", "none", "cnn", "convgru")

@@ -35,6 +35,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from stereodiff_jax.config import LoopSettings, RunSettings, parse_run
 from stereodiff_jax.train import step as step_lib
 from stereodiff_jax.train.checkpoint import (
     REFINEMENT_FIELDS,
@@ -54,9 +55,6 @@ class TrainingDiverged(RuntimeError):
 def build_source(config: ml_collections.ConfigDict, which: str = "train"):
     """The dataset named by `config.data.train` (or `.val`)."""
     d = config.data
-    if which == "train" and float(d.get("photometric", 0.0)) < 0:
-        raise ValueError(f"config.data.photometric = {d.photometric} must be >= 0 "
-                         "(0: no photometric jitter)")
     name = d.train if which == "train" else d.val
     hw = tuple(int(v) for v in d.synthetic_hw)
     if name == "synthetic":
@@ -104,16 +102,7 @@ def build_source(config: ml_collections.ConfigDict, which: str = "train"):
 
 def augment_settings(config: ml_collections.ConfigDict) -> Optional[pipeline.Augment]:
     """The training loader's `pipeline.Augment` from config.data.aug_* (None when all off)."""
-    d = config.data
-    try:
-        aug = pipeline.Augment(scale=tuple(float(v) for v in d.get("aug_scale", (0.0, 0.0))),
-                               stretch=float(d.get("aug_stretch", 0.0)),
-                               color=float(d.get("aug_color", 0.0)),
-                               noise_blur=float(d.get("aug_noise_blur", 0.0)),
-                               eraser=float(d.get("aug_eraser", 0.0)))
-    except ValueError as e:
-        raise ValueError(f"config.data: {e}") from None
-    return aug if aug.spatial or aug.views else None
+    return LoopSettings.from_config(config).augment
 
 
 def synthetic_variety(config: ml_collections.ConfigDict) -> Variety:
@@ -212,7 +201,7 @@ def _track_finite(ok, first_bad, finite, step):
     return ok & finite, first_bad
 
 
-def validate(state, config, source, max_pairs: int) -> dict:
+def validate(state, run: RunSettings, source, max_pairs: int) -> dict:
     """EPE of the initial and refined maps on the first `max_pairs` pairs (predict path)."""
     from stereodiff_jax import inference
     from stereodiff_jax.evaluation import metrics
@@ -221,9 +210,9 @@ def validate(state, config, source, max_pairs: int) -> dict:
     acc_i, acc_r = metrics.ErrorAccumulator(), metrics.ErrorAccumulator()
     for i in range(min(max_pairs, len(source))):
         s = source[i]
-        pred = inference.predict(variables, s["left"], s["right"], config=config,
-                                 num_steps=int(config.diffusion.num_steps))
-        valid = s["valid"] & (s["disp"] > 0) & (s["disp"] < config.model.max_disp)
+        pred = inference.predict(variables, s["left"], s["right"], config=run.config,
+                                 num_steps=len(run.sampler.indices))
+        valid = s["valid"] & (s["disp"] > 0) & (s["disp"] < run.model.max_disp)
         acc_i.update(pred.initial, s["disp"], {"all": valid})
         acc_r.update(pred.refined, s["disp"], {"all": valid})
     pi, pr = acc_i.pooled()["all"], acc_r.pooled()["all"]
@@ -248,12 +237,13 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, progress: bool = T
     """
     if crash_after_step is None and os.environ.get(CRASH_ENV):
         crash_after_step = int(os.environ[CRASH_ENV])
-    t_cfg = config.train
+    run = parse_run(config)  # the only reading of the config's fields; `run` goes down
+    loop = run.loop
     os.makedirs(workdir, exist_ok=True)
     is_main = jax.process_index() == 0
     mesh = make_mesh()
     n_dev = mesh.devices.size
-    global_batch = int(t_cfg.batch_size)
+    global_batch = loop.batch_size
     if global_batch % n_dev:
         raise ValueError(f"train.batch_size={global_batch} must be divisible by the {n_dev} "
                          f"devices of the mesh")
@@ -264,13 +254,13 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, progress: bool = T
     repl = NamedSharding(mesh, P())
     data_sh = NamedSharding(mesh, P("data"))
 
-    settings = step_lib.StepSettings.from_config(config)
-    key = jax.random.PRNGKey(int(config.seed))
+    settings = run.step
+    key = jax.random.PRNGKey(loop.seed)
     init_key, step_key = jax.random.split(key)
     ckpt = Checkpointer(os.path.join(workdir, "checkpoints"),
-                        max_to_keep=int(t_cfg.keep_checkpoints))
+                        max_to_keep=loop.keep_checkpoints)
 
-    initialiser = step_lib.lower_train_state(config, init_key)  # traced once, compiled if fresh
+    initialiser = step_lib.lower_train_state(run, init_key)  # traced once, compiled if fresh
     abstract = jax.tree_util.tree_map(
         lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=repl), initialiser.out_info)
     data_state = None
@@ -282,16 +272,16 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, progress: bool = T
     else:
         start = 0
         state = jax.device_put(initialiser.compile()(init_key), repl)
-        if t_cfg.init_from:
-            fresh = tuple(str(k) for k in t_cfg.get("init_fresh", ()))
-            variables, saved = restore_variables(t_cfg.init_from)
+        if loop.init_from:
+            fresh = loop.init_fresh
+            variables, saved = restore_variables(loop.init_from)
             refines_fresh = any(k in step_lib.REFINEMENT_OPERATORS for k in fresh)
-            check_compatible(saved.to_dict(), config.to_dict(), t_cfg.init_from,
+            check_compatible(saved.to_dict(), config.to_dict(), loop.init_from,
                              REFINEMENT_FIELDS if refines_fresh else frozenset())
             state = step_lib.start_from(state, jax.device_put(dict(variables), repl), fresh)
             if is_main:
                 kept = f" ({', '.join(fresh)} freshly initialised)" if fresh else ""
-                print(f"initialised from {t_cfg.init_from}{kept}", flush=True)
+                print(f"initialised from {loop.init_from}{kept}", flush=True)
     # Only now that a resumed checkpoint or init_from was accepted: a refused restore leaves
     # the workdir's config.json as the run that wrote it left it.
     _write_config(workdir, config, is_main)
@@ -300,21 +290,34 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, progress: bool = T
         _drop_log_after(log_path, start)
 
     source = build_source(config, "train")
-    loader = pipeline.make_train_loader(source, batch_size=local_batch, crop=t_cfg.crop_size,
-                                        seed=int(config.seed),
-                                        worker_count=int(config.data.worker_count),
-                                        photometric=float(config.data.get("photometric", 0.0)),
-                                        augment=augment_settings(config))
-    it = iter(loader)
+
+    def loader_iter(seed):
+        return iter(pipeline.make_train_loader(
+            source, batch_size=local_batch, crop=loop.crop_size, seed=seed,
+            worker_count=loop.worker_count, photometric=loop.photometric,
+            augment=loop.augment))
+
+    it = loader_iter(loop.seed)
     if data_state is not None:
-        it.set_state(data_state)
-    val_source = build_source(config, "val") if int(config.data.val_size) > 0 else None
+        try:
+            it.set_state(data_state)
+        except ValueError as e:  # grain compares the sources' repr
+            if "does not match" not in str(e):
+                raise
+            # The run resumes with other training data (a changed data.* field): the saved
+            # position belongs to the old source, so the new one starts its own order, seeded
+            # by the step (a second resume at this step gives the same batches).
+            it = loader_iter(loop.seed + start)
+            if is_main:
+                print(f"the training data changed since checkpoint {start} ({source!r}): the "
+                      f"loader starts a new order at this step", flush=True)
+    val_source = build_source(config, "val") if loop.val_size > 0 else None
 
     step_fn = jax.jit(
         lambda s, b, k: step_lib.train_step(s, b, k, settings=settings),
         in_shardings=(repl, data_sh, repl), out_shardings=(repl, repl), donate_argnums=(0,))
 
-    num_steps = int(t_cfg.num_steps)
+    num_steps = loop.num_steps
     bar = None
     if progress and is_main:
         from tqdm import tqdm
@@ -335,8 +338,8 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, progress: bool = T
             if bar is not None:
                 bar.update(1)
             stop = bool(on_step(step, state)) if on_step is not None else False
-            do_log = step % int(t_cfg.log_every_steps) == 0 or step == num_steps or stop
-            do_ckpt = step % int(t_cfg.checkpoint_every_steps) == 0 or step == num_steps or stop
+            do_log = step % loop.log_every_steps == 0 or step == num_steps or stop
+            do_ckpt = step % loop.checkpoint_every_steps == 0 or step == num_steps or stop
             if do_log or do_ckpt:
                 host = {k: float(v) for k, v in jax.device_get(metrics).items()}
                 if not bool(jax.device_get(ok)):
@@ -359,9 +362,9 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, progress: bool = T
                 ckpt.save(step, state, config, it.get_state())
                 if crash_after_step is not None and step >= crash_after_step:
                     os._exit(17)
-            if (val_source is not None and int(t_cfg.eval_every_steps) > 0
-                    and step % int(t_cfg.eval_every_steps) == 0):
-                rec = validate(state, config, val_source, int(config.data.val_size))
+            if (val_source is not None and loop.eval_every_steps > 0
+                    and step % loop.eval_every_steps == 0):
+                rec = validate(state, run, val_source, loop.val_size)
                 rec["step"] = step
                 if is_main:
                     _log(log_path, rec)

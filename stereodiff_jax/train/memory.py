@@ -29,6 +29,7 @@ import ml_collections
 import numpy as np
 from jax._src.ad_checkpoint import saved_residuals
 
+from stereodiff_jax.config import parse_run
 from stereodiff_jax.train import step as step_lib
 
 GB = 1e9
@@ -78,11 +79,12 @@ def train_step_estimate(config: ml_collections.ConfigDict, batch: Optional[int] 
     """The estimate for `config` (its batch size and crop unless given). Returns GB and
     TFLOP figures: {"batch", "height", "width", "saved_residuals_gb", "state_gb",
     "transient_gb", "estimated_peak_gb", "step_tflops" (None without `flops`)}."""
-    b = int(batch or config.train.batch_size)
-    h, w = (int(v) for v in config.train.crop_size)
+    run = parse_run(config)
+    b = int(batch or run.loop.batch_size)
+    h, w = run.loop.crop_size
     h, w = int(height or h), int(width or w)
-    settings = step_lib.StepSettings.from_config(config)
-    state = jax.eval_shape(lambda k: step_lib.create_train_state(config, k),
+    settings = run.step
+    state = jax.eval_shape(lambda k: step_lib.create_train_state(run, k),
                            jax.random.PRNGKey(0))
     data = abstract_batch(b, h, w)
     key = jax.random.PRNGKey(0)

@@ -12,7 +12,6 @@ pixels are not in the loss).
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 from typing import Any
 
@@ -23,7 +22,8 @@ import optax
 from flax.training import train_state
 
 from stereodiff_jax.diffusion import schedule as sched_lib
-from stereodiff_jax.config import model_config
+# StepSettings is defined with the other typed settings in config.py (read from here too).
+from stereodiff_jax.config import OptimizerSettings, StepSettings, parse_run
 from stereodiff_jax.train.losses import stereodiffuer_loss, training_valid_mask
 from stereodiff_jax.models.cost_volume import avg_pool
 from stereodiff_jax.models.refiners import update_weights
@@ -32,7 +32,7 @@ from stereodiff_jax.models.regression import (
     normalize_disparity,
     resize_map,
 )
-from stereodiff_jax.models.stereodiffuer import ModelConfig, StereoDiffuer, init_model_variables
+from stereodiff_jax.models.stereodiffuer import StereoDiffuer, init_model_variables
 
 
 class TrainState(train_state.TrainState):
@@ -46,84 +46,12 @@ def inference_variables(state: TrainState) -> dict:
     return {"params": params, "batch_stats": state.batch_stats}
 
 
-@dataclasses.dataclass(frozen=True)
-class StepSettings:
-    """The static part of a training step (hashable)."""
-
-    model: ModelConfig
-    num_timesteps: int = 1000
-    cosine_s: float = 0.008
-    refine_scales: tuple = (0, 1, 2)
-    loss_weights: tuple = (0.5, 0.7, 1.0)
-    init_loss: str = "mse"
-    refine_loss: str = "mse"
-    ema_decay: float = 0.0
-    noised: str = "target"
-    start: str = "noise"
-    clip_y0: bool = True
-    trainable: str = "all"
-
-    @classmethod
-    def from_config(cls, config: ml_collections.ConfigDict) -> "StepSettings":
-        scales = tuple(int(k) for k in config.diffusion.train_refine_scales)
-        if not scales or any(k not in (0, 1, 2) for k in scales) or len(set(scales)) != len(scales):
-            raise ValueError(f"diffusion.train_refine_scales must be distinct values of (0, 1, 2), "
-                             f"got {scales}")
-        t = config.train
-        # With fewer pyramid scales (model.scales = K < 3) the config's indices and weights
-        # (written for three scales, 0 coarsest) are re-indexed from the finest: scale k of
-        # the three is k - (3 - K) of the K that exist; scales that do not exist are dropped.
-        n_scales = int(config.model.get("scales", 3))
-        drop = 3 - n_scales
-        scales = tuple(k - drop for k in scales if k >= drop)
-        if str(config.model.get("refinement", "diffusion")) == "none":
-            scales = ()  # the initial maps are the output: no refined loss terms
-        elif not scales:
-            raise ValueError(f"diffusion.train_refine_scales {tuple(config.diffusion.train_refine_scales)} "
-                             f"names none of the {n_scales} scales that exist (model.scales)")
-        weights = tuple(float(w) for w in t.loss_weights)[drop:]
-        for field in ("init_loss", "refine_loss"):
-            if t.get(field, "mse") not in LOSSES:
-                raise ValueError(f"train.{field} must be one of {LOSSES}, got {t.get(field)!r}")
-        decay = float(t.get("ema_decay", 0.0))
-        if not 0.0 <= decay < 1.0:
-            raise ValueError(f"train.ema_decay must be in [0, 1), got {decay}")
-        d = config.diffusion
-        noised = str(d.get("train_noised", "target"))
-        if noised not in NOISED:
-            raise ValueError(f"diffusion.train_noised must be one of {NOISED}, got {noised!r}")
-        return cls(model=model_config(config),
-                   num_timesteps=int(config.diffusion.num_timesteps),
-                   cosine_s=float(config.diffusion.cosine_s),
-                   refine_scales=scales,
-                   loss_weights=weights,
-                   init_loss=str(t.get("init_loss", "mse")),
-                   refine_loss=str(t.get("refine_loss", "mse")),
-                   ema_decay=decay,
-                   noised=noised, start=str(d.start), clip_y0=bool(d.clip_y0),
-                   trainable=_check_trainable(str(t.get("trainable", "all"))))
-
-
-LOSSES = ("mse", "smooth_l1")
-
-
-# What the training step noises into y^[j] (diffusion.train_noised): "target" (the paper's
-# forward process, q(y^[j] | y0)) or "initial" (ours: the initial map in the diffusion's
-# space, norm(D_ini) without gradient; the U-Net still predicts y0).
-NOISED = ("target", "initial")
-TRAINABLE = ("all", "refinement")
 # The refinement operators' modules: the diffusion U-Net, or the CNN / ConvGRU refiner.
 REFINEMENT_OPERATORS = ("unet", "refiner")
 # What train.trainable = "refinement" updates: SAP (or the attention module in its place), the
 # cross-attention, the condition's norm and the refinement operator; the stereo part
 # (features, the regularisers) is held fixed.
 REFINEMENT_MODULES = ("sap", "attention", "cross_attention", "cond_norm") + REFINEMENT_OPERATORS
-
-
-def _check_trainable(value: str) -> str:
-    if value not in TRAINABLE:
-        raise ValueError(f"train.trainable must be one of {TRAINABLE}, got {value!r}")
-    return value
 
 
 def _hold_fixed(params, trainable: str):
@@ -136,63 +64,59 @@ def _hold_fixed(params, trainable: str):
             for k, v in params.items()}
 
 
-LR_SCHEDULES = ("piecewise", "cosine")
-
-
-def learning_rate_schedule(config: ml_collections.ConfigDict) -> optax.Schedule:
-    """The learning rate against the optimiser step.
+def learning_rate_schedule(opt) -> optax.Schedule:
+    """The learning rate against the optimiser step (`opt`: OptimizerSettings, or a config).
 
     "piecewise" (the paper): lr multiplied by lr_decay once the 0-based epoch reaches each
     boundary. "cosine" (ours, for short CPU budgets): linear warm-up over
     `train.warmup_steps`, then cosine decay to `lr * train.lr_final_fraction` at
     `train.num_steps`.
     """
-    t = config.train
-    kind = t.get("lr_schedule", "piecewise")
-    if kind == "piecewise":
-        bounds = {int(e) * int(t.steps_per_epoch): float(t.lr_decay)
-                  for e in t.lr_boundaries_epochs}
-        return optax.piecewise_constant_schedule(float(t.learning_rate), bounds)
-    if kind == "cosine":
-        lr, total = float(t.learning_rate), int(t.num_steps)
-        warm = int(t.get("warmup_steps", 0))
-        if not 0 <= warm < total:
-            raise ValueError(f"train.warmup_steps={warm} must be in [0, num_steps={total})")
-        return optax.warmup_cosine_decay_schedule(
-            0.0 if warm else lr, lr, warm, total, end_value=lr * float(t.get("lr_final_fraction", 0.0)))
-    raise ValueError(f"train.lr_schedule must be one of {LR_SCHEDULES}, got {kind!r}")
+    if isinstance(opt, ml_collections.ConfigDict):
+        opt = OptimizerSettings.from_config(opt)
+    if opt.schedule == "piecewise":
+        bounds = {e * opt.steps_per_epoch: opt.lr_decay for e in opt.lr_boundaries_epochs}
+        return optax.piecewise_constant_schedule(opt.learning_rate, bounds)
+    lr, warm = opt.learning_rate, opt.warmup_steps
+    return optax.warmup_cosine_decay_schedule(0.0 if warm else lr, lr, warm, opt.num_steps,
+                                              end_value=lr * opt.lr_final_fraction)
 
 
-def make_optimizer(config: ml_collections.ConfigDict) -> optax.GradientTransformation:
-    t = config.train
+def make_optimizer(opt) -> optax.GradientTransformation:
+    """Adam with `learning_rate_schedule(opt)` (`opt`: OptimizerSettings, or a config)."""
+    if isinstance(opt, ml_collections.ConfigDict):
+        opt = OptimizerSettings.from_config(opt)
     return optax.inject_hyperparams(optax.adam)(
-        learning_rate=learning_rate_schedule(config), b1=float(t.adam_b1), b2=float(t.adam_b2))
+        learning_rate=learning_rate_schedule(opt), b1=opt.adam_b1, b2=opt.adam_b2)
 
 
-def create_train_state(config: ml_collections.ConfigDict, key: jax.Array) -> TrainState:
-    """Initialises parameters at the config's crop size and the Adam state.
+def create_train_state(run, key: jax.Array) -> TrainState:
+    """Initialises parameters at the run's crop size and the Adam state (`run`:
+    RunSettings, or a config).
 
     One compiled program: built op by op, the optimiser's zeros and the EMA's copies would
     each compile a small program per parameter shape (about 100 for the smoke config: a
     6-step run compiled 198 programs before, 93 after)."""
-    return jax.jit(_state_builder(config))(key)
+    return jax.jit(_state_builder(run))(key)
 
 
-def lower_train_state(config: ml_collections.ConfigDict, key: jax.Array) -> jax.stages.Lowered:
+def lower_train_state(run, key: jax.Array) -> jax.stages.Lowered:
     """`create_train_state`'s program, traced once: `.out_info` is the state's abstract value
     (shapes and dtypes, what a restore needs) and `.compile()(key)` the state itself, so a
     run that may resume or start fresh traces the network's initialiser only once."""
-    return jax.jit(_state_builder(config)).lower(key)
+    return jax.jit(_state_builder(run)).lower(key)
 
 
-def _state_builder(config: ml_collections.ConfigDict):
-    cfg = model_config(config)
-    h, w = config.train.crop_size
-    ema = float(config.train.get("ema_decay", 0.0)) > 0
-    tx = make_optimizer(config)
+def _state_builder(run):
+    if isinstance(run, ml_collections.ConfigDict):
+        run = parse_run(run)
+    cfg = run.model
+    h, w = run.loop.crop_size
+    ema = run.step.ema_decay > 0
+    tx = make_optimizer(run.optimizer)
 
     def build(key):
-        variables = init_model_variables(cfg, key, int(h), int(w))
+        variables = init_model_variables(cfg, key, h, w)
         state = TrainState.create(
             apply_fn=StereoDiffuer(cfg).apply,
             params=variables["params"],
