@@ -344,6 +344,7 @@ def test_synthetic_variety_keeps_the_layout_and_the_geometry():
         Variety(object_slant=-0.1)
     # the config's fields reach the training source only; bad values name the config
     from configs import small
+    from stereodiff_jax.config import parse_run
     from stereodiff_jax.train import loop as train_loop
 
     cfg = small.get_config()
@@ -355,9 +356,9 @@ def test_synthetic_variety_keeps_the_layout_and_the_geometry():
     cfg.data.synthetic_ground = 2.0
     with pytest.raises(ValueError, match=r"config.data.synthetic_\*: Variety.ground"):
         train_loop.build_source(cfg, "train")
-    cfg.data.synthetic_ground, cfg.data.photometric = 0.5, -1.0
+    cfg.data.synthetic_ground, cfg.data.photometric = 0.5, -1.0  # a loader option: parse_run
     with pytest.raises(ValueError, match="config.data.photometric"):
-        train_loop.build_source(cfg, "train")
+        parse_run(cfg)
 
 
 def test_photometric_jitter_changes_colours_only_and_differs_between_views():
