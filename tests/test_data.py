@@ -208,6 +208,26 @@ def test_pipeline_crops_consistently_and_resumes():
         np.testing.assert_array_equal(got["disp"], e["disp"])
     it3 = iter(pipeline.make_train_loader(_PositionSource(), batch_size=2, crop=(8, 16), seed=3))
     np.testing.assert_array_equal(next(it3)["disp"], first[0]["disp"])  # same seed, same data
+    # resumed with other data (train.loop: a changed data.* field): grain refuses the saved
+    # state as it is; with the new source's name in it, the loader goes on from the same
+    # position, the same examples and crops read from the new source
+    from stereodiff_jax.train.loop import _with_current_source
+
+    it4 = iter(pipeline.make_train_loader(_ShiftedSource(), batch_size=2, crop=(8, 16), seed=3))
+    with pytest.raises(ValueError, match="DataSource in checkpoint does not match"):
+        it4.set_state(state)
+    it4.set_state(_with_current_source(state, it4))
+    for e in expect:
+        np.testing.assert_array_equal(next(it4)["disp"], e["disp"] + 0.5)
+
+
+class _ShiftedSource(_PositionSource):
+    def __repr__(self):
+        return "ShiftedSource()"
+
+    def __getitem__(self, i):
+        out = super().__getitem__(i)
+        return dict(out, disp=out["disp"] + 0.5)
 
 
 def test_global_batches_do_not_depend_on_the_process_count():

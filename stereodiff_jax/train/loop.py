@@ -194,6 +194,15 @@ def _write_config(workdir: str, config: ml_collections.ConfigDict, is_main: bool
                 f"--workdir of a multi-host run must be on a filesystem shared by all hosts")
 
 
+def _with_current_source(saved, it):
+    """A saved grain iterator state with `it`'s sampler and source in place of the saved
+    ones: the same position in the index order, read from the current source."""
+    state, now = json.loads(saved), json.loads(it.get_state())
+    state["sampler"], state["data_source"] = now["sampler"], now["data_source"]
+    out = json.dumps(state, indent=4)
+    return out.encode() if isinstance(saved, bytes) else out
+
+
 @jax.jit
 def _track_finite(ok, first_bad, finite, step):
     """Device-side: ok &= finite, remembering the first step where it failed."""
@@ -291,26 +300,25 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, progress: bool = T
 
     source = build_source(config, "train")
 
-    def loader_iter(seed):
-        return iter(pipeline.make_train_loader(
-            source, batch_size=local_batch, crop=loop.crop_size, seed=seed,
-            worker_count=loop.worker_count, photometric=loop.photometric,
-            augment=loop.augment))
-
-    it = loader_iter(loop.seed)
+    it = iter(pipeline.make_train_loader(
+        source, batch_size=local_batch, crop=loop.crop_size, seed=loop.seed,
+        worker_count=loop.worker_count, photometric=loop.photometric, augment=loop.augment))
     if data_state is not None:
         try:
             it.set_state(data_state)
-        except ValueError as e:  # grain compares the sources' repr
-            if "does not match" not in str(e):
+        except ValueError as e:  # grain compares the sampler and the source by their repr
+            if "Worker count in checkpoint" in str(e):
+                raise ValueError(f"data.worker_count is {loop.worker_count}, but checkpoint "
+                                 f"{start} was written with another: resume with the worker "
+                                 f"count that wrote it") from None
+            if "DataSource in checkpoint" not in str(e) and "Sampler in checkpoint" not in str(e):
                 raise
-            # The run resumes with other training data (a changed data.* field): the saved
-            # position belongs to the old source, so the new one starts its own order, seeded
-            # by the step (a second resume at this step gives the same batches).
-            it = loader_iter(loop.seed + start)
+            # The run resumes with other training data (a changed data.* field): the loader
+            # keeps its saved position in the index order and reads the new source from there.
+            it.set_state(_with_current_source(data_state, it))
             if is_main:
-                print(f"the training data changed since checkpoint {start} ({source!r}): the "
-                      f"loader starts a new order at this step", flush=True)
+                print(f"the training data changed since checkpoint {start}: the loader "
+                      f"continues at its saved position with {source!r}", flush=True)
     val_source = build_source(config, "val") if loop.val_size > 0 else None
 
     step_fn = jax.jit(
