@@ -150,8 +150,9 @@ def test_no_existing_refined_scale_is_an_error():
         step_lib.StepSettings.from_config(c)
 
 
-@pytest.mark.parametrize("overrides", [{"attention": "se", "scales": 1, "refinement": "cnn"},
-                                       {"attention": "nonlocal", "scales": 2,
+# (The SE module with the CNN refiner on one scale takes its real steps in
+# test_train_step_options.py::test_trainable_refinement_holds_the_stereo_part_exactly.)
+@pytest.mark.parametrize("overrides", [{"attention": "nonlocal", "scales": 2,
                                         "refinement": "convgru"}])
 def test_switches_take_a_real_training_step(overrides, random_smoke_batch):
     c = load_config("configs/smoke.py")
