@@ -35,7 +35,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from stereodiff_jax.config import LoopSettings, RunSettings, parse_run
+from stereodiff_jax.config import RunSettings, parse_run
 from stereodiff_jax.train import step as step_lib
 from stereodiff_jax.train.checkpoint import (
     REFINEMENT_FIELDS,
@@ -98,11 +98,6 @@ def build_source(config: ml_collections.ConfigDict, which: str = "train"):
 
         return PackedSource(d.tfds_name, d.tfds_dir, "train" if which == "train" else "validation")
     raise ValueError(f"config.data.{which} = {name!r} is not a known source")
-
-
-def augment_settings(config: ml_collections.ConfigDict) -> Optional[pipeline.Augment]:
-    """The training loader's `pipeline.Augment` from config.data.aug_* (None when all off)."""
-    return LoopSettings.from_config(config).augment
 
 
 def synthetic_variety(config: ml_collections.ConfigDict) -> Variety:
