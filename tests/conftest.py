@@ -54,8 +54,9 @@ import pytest  # noqa: E402
 @pytest.fixture
 def random_smoke_batch():
     """A function (seed, batch, height, width) -> a random uint8 training batch with
-    disparities in [1, 40) px and every pixel valid (smoke-config sizes by default)."""
-    def make(seed=0, batch=1, height=64, width=128):
+    disparities in [1, 40) px and every pixel valid; 64 x 64 by default, the smallest size
+    the smoke config takes (a training step runs in about a third of a 64 x 128 step's time)."""
+    def make(seed=0, batch=1, height=64, width=64):
         rng = _np.random.default_rng(seed)
         return {"left": rng.integers(0, 255, (batch, height, width, 3), dtype=_np.uint8),
                 "right": rng.integers(0, 255, (batch, height, width, 3), dtype=_np.uint8),
@@ -65,9 +66,16 @@ def random_smoke_batch():
 
 
 # What the tests of the training machinery (what trains, what is held, what loads) use: the
-# smoke config with one cost-volume scale and no guided-upsampling cue, whose training step
-# compiles in about half the smoke config's time. The tests of the model itself keep all of it.
-LEAN = {"scales": 1, "cond_dini_guided": False}
+# smoke config with one cost-volume scale, no guided-upsampling cue and XLA's own 3-D
+# convolutions (what accelerators run; "auto" picks the CPU forms only on the CPU), whose
+# training step compiles in about half the smoke config's time. The tests of the model
+# itself keep all of it.
+LEAN = {"scales": 1, "cond_dini_guided": False, "conv3d_impl": "lax"}
+# What the tests of the training loop and the tools use, where nothing depends on the network
+# (checkpoints, resume, two processes, the tools' plumbing): LEAN without SAP and the
+# cross-attention and with a one-level U-Net; its training step compiles in about 70 % of
+# LEAN's time.
+MACHINERY = {**LEAN, "condition": "dini_only", "attention": "none", "unet_mults": (1,)}
 
 
 def lean_smoke_config():
@@ -118,35 +126,41 @@ def pytest_collection_modifyitems(config, items):
 
 
 # STEREODIFF_TEST_PROFILE=FILE: one JSON line per test with the seconds this process spent
-# in XLA compilation and the number of programs it compiled (from JAX's own timing log
-# records), to see where the suite's time goes (`pytest --durations` gives the wall time).
+# in XLA compilation, the number of programs it compiled and how many of those came from the
+# persistent cache (from JAX's own log records), and the programs that took over a second by
+# name: to see where the suite's time goes and which programs two tests could share
+# (`pytest --durations` gives the wall time). A module-scoped fixture's programs count for
+# the first test that uses it.
 if os.environ.get("STEREODIFF_TEST_PROFILE"):
     import json as _json
     import logging as _logging
     import re as _re
 
-    _spent = {"compile_s": 0.0, "compiles": 0}
+    _spent = {"compile_s": 0.0, "compiles": 0, "cache_hits": 0, "slow_programs": []}
 
     class _TimingLog(_logging.Handler):
         def emit(self, record):
             msg = record.getMessage()
-            m = _re.search(r"Finished XLA compilation of .* in ([\d.e-]+) ?s", msg)
+            m = _re.search(r"Finished XLA compilation of (.*) in ([\d.e-]+) ?s", msg)
             if m:
-                _spent["compile_s"] += float(m.group(1))
+                _spent["compile_s"] += float(m.group(2))
                 _spent["compiles"] += 1
+                if float(m.group(2)) >= 1.0:
+                    _spent["slow_programs"].append((m.group(1), round(float(m.group(2)), 1)))
+            elif msg.startswith("Persistent compilation cache hit"):
+                _spent["cache_hits"] += 1
 
-    for _name in ("jax._src.dispatch", "jax._src.interpreters.pxla", "jax._src.pjit"):
+    for _name in ("jax._src.dispatch", "jax._src.interpreters.pxla", "jax._src.pjit",
+                  "jax._src.compiler"):
         _logger = _logging.getLogger(_name)
         _logger.setLevel(_logging.DEBUG)
         _logger.addHandler(_TimingLog())
         _logger.propagate = False
 
-    @pytest.fixture(autouse=True)
-    def _profile_test(request):
-        before = dict(_spent)
-        yield
-        row = {"test": request.node.nodeid, **{k: _spent[k] - before[k] for k in _spent}}
+    def pytest_runtest_logfinish(nodeid, location):
+        row = {"test": nodeid, **_spent}
         path = os.environ["STEREODIFF_TEST_PROFILE"] + "." + os.environ.get(
             "PYTEST_XDIST_WORKER", "main")
         with open(path, "a") as f:
             f.write(_json.dumps(row) + "\n")
+        _spent.update(compile_s=0.0, compiles=0, cache_hits=0, slow_programs=[])

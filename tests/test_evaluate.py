@@ -16,21 +16,25 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SMOKE = os.path.join(REPO, "configs", "smoke.py")
 
 
+# The tests below share four compiled predict programs (one per padded size, step count,
+# sample count and guided output), so every pair pads to 64 x 128 and runs one step.
+
+
 def test_own_pair_mode_writes_every_output(tmp_path):
     rng = np.random.default_rng(0)
-    left = rng.integers(0, 256, (70, 90, 3), dtype=np.uint8)
+    left = rng.integers(0, 256, (50, 100, 3), dtype=np.uint8)  # pads to 64 x 128
     io.write_image(tmp_path / "l.png", left)
     io.write_image(tmp_path / "r.png", np.roll(left, -3, axis=1))
     out = tmp_path / "out"
     evaluate.main(["--config", SMOKE, "--left", str(tmp_path / "l.png"), "--right",
-                   str(tmp_path / "r.png"), "--out", str(out), "--steps", "2"])
+                   str(tmp_path / "r.png"), "--out", str(out), "--steps", "1"])
     refined = io.read_pfm(out / "disparity.pfm")
     initial = io.read_pfm(out / "initial.pfm")
-    assert refined.shape == initial.shape == (70, 90)
+    assert refined.shape == initial.shape == (50, 100)
     kitti, valid = io.read_kitti_disparity(out / "disparity.png")
-    assert valid.all() and kitti.shape == (70, 90)
+    assert valid.all() and kitti.shape == (50, 100)
     np.testing.assert_allclose(kitti, np.maximum(refined, 1 / 256), atol=1 / 256)
-    assert io.read_image(out / "disparity_color.png").shape == (70, 90, 3)
+    assert io.read_image(out / "disparity_color.png").shape == (50, 100, 3)
 
 
 def test_own_pair_size_mismatch_is_reported(tmp_path):
@@ -146,9 +150,9 @@ def test_uncertainty_outputs_in_dataset_and_own_pair_modes(tmp_path):
 
 def test_real_set_mode_rescales_and_reports_means_over_pairs(tmp_path):
     """--dataset real: a pair inside the model's range is predicted as it is, one beyond it
-    (GT up to 120 px, D = 64) at half size; both sizes compile the own-pair test's program."""
+    (GT up to 120 px, D = 64) at half size; both pad to the dataset test's 64 x 128."""
     rng = np.random.default_rng(1)
-    for name, (H, W), top, ds in (("near", (70, 90), 30.0, "A"), ("far", (140, 180), 120.0, "B")):
+    for name, (H, W), top, ds in (("near", (50, 100), 30.0, "A"), ("far", (100, 200), 120.0, "B")):
         d = np.linspace(top / 4, top, W, dtype=np.float32)[None].repeat(H, 0)
         d[:5] = np.inf  # no ground truth there
         f = tmp_path / "real" / name
@@ -159,7 +163,7 @@ def test_real_set_mode_rescales_and_reports_means_over_pairs(tmp_path):
         (f / "meta.json").write_text(json.dumps({"dataset": ds}))
     out = tmp_path / "out"
     full = evaluate.main(["--config", SMOKE, "--dataset", "real", "--root", str(tmp_path / "real"),
-                          "--out", str(out), "--steps", "2", "--num_figures", "0"])
+                          "--out", str(out), "--steps", "1", "--num_figures", "0"])
     rep = full["real"]
     pairs = {r["id"]: r for r in rep["details"]["per_pair"]}
     assert pairs["near"]["scale"] == 1.0

@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import pytest
 
-from conftest import LEAN, lean_smoke_config
+from conftest import MACHINERY, lean_smoke_config
 from stereodiff_jax.train import memory
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -68,7 +68,7 @@ def test_gpu_check_tiny_writes_every_section(tmp_path):
     out = tmp_path / "check.json"
     # float32 only: the bfloat16 rows run the same code with another compute dtype, whose
     # training and predict tests/test_mixed_precision.py checks
-    lean = [x for k, v in LEAN.items() for x in ("--set", f"model.{k}={v}")]  # conftest.py
+    lean = [x for k, v in MACHINERY.items() for x in ("--set", f"model.{k}={v}")]  # conftest.py
     gpu_check.main(["--tiny", "--out", str(out), "--steps", "4", "--repeats", "1",
                     "--dtypes", "float32", *lean])
     rep = json.loads(out.read_text())

@@ -16,7 +16,8 @@ STEPS = 10
 # Measured on this CPU (20 smoke steps, the same batches and keys, bfloat16 + remat against
 # float32): the relative difference of a step's loss grew from 0.09 % at step 1 to at most
 # 5.0 % (step 12), mean 1.2 %; the bounds leave room for other backends' rounding. The test
-# trains the lean smoke config (conftest.LEAN: one scale, no guided cue; half the compile).
+# trains the lean smoke config (conftest.LEAN: one scale, no guided cue, XLA's 3-D
+# convolutions; half the compile) on 64 x 64 crops for 10 steps: at most 2.5 %, mean 0.5 %.
 LOSS_MAX_REL = 0.10
 LOSS_MEAN_REL = 0.03
 
@@ -32,10 +33,12 @@ def _config(dtype, lean=False):
 
 
 def _batches(n):
+    """n synthetic pairs, 64 x 64 crops (the right half of a 64 x 128 pair, so every left
+    pixel's match is in view up to 64 px)."""
     src = SyntheticStereo(size=n, height=64, width=128, max_disp=64, seed=3)
     out = []
     for i in range(n):
-        s = src[i]
+        s = {k: src[i][k][:, 64:] for k in ("left", "right", "disp")}
         out.append({"left": s["left"][None], "right": s["right"][None],
                     "disp": s["disp"][None].astype(np.float32),
                     "valid": np.isfinite(s["disp"])[None] & (s["disp"][None] > 0)})

@@ -132,7 +132,6 @@ def test_bad_arguments():
 
 def test_return_all_gives_every_evaluation_largest_index_first():
     idx = S.sampling_indices(4)
-    calls = []
 
     def den(y, j, cond):  # y0_hat = j / 1000 everywhere: each evaluation is identifiable
         return jnp.broadcast_to((j.astype(jnp.float32) / 1000.0)[:, None], y.shape)

@@ -14,7 +14,7 @@ import pytest
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from conftest import LEAN
+from conftest import MACHINERY
 from stereodiff_jax.train import step as step_lib
 from stereodiff_jax.train.checkpoint import (
     Checkpointer,
@@ -32,11 +32,13 @@ pytestmark = [pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExcepti
                                          "was never awaited:RuntimeWarning")]
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-# The loop's mechanics do not depend on the network: the lean smoke config (conftest.py),
-# 6 steps of batch 2, a checkpoint every 2.
+# The loop's mechanics do not depend on the network: the smoke config with
+# conftest.MACHINERY's fields, 6 steps of batch 2 on 64 x 64 crops (a third of a 64 x 128
+# step's time), a checkpoint every 2.
 COMMON = ["--config.train.num_steps=6", "--config.train.checkpoint_every_steps=2",
           "--config.train.log_every_steps=2", "--config.data.val_size=0",
-          "--config.train.batch_size=2"] + [f"--config.model.{k}={v}" for k, v in LEAN.items()]
+          "--config.train.batch_size=2", "--config.train.crop_size=(64,64)"] + [f"--config.model.{k}={v}"
+                                            for k, v in MACHINERY.items()]
 TRAIN_TOOL = os.path.join(os.path.dirname(sys.executable), "stereodiff-train")
 EVALUATE_TOOL = os.path.join(os.path.dirname(sys.executable), "stereodiff-evaluate")
 
@@ -304,10 +306,10 @@ def test_one_and_two_devices_give_the_same_loss_and_gradients():
     settings = step_lib.StepSettings.from_config(config)
     state = step_lib.create_train_state(config, jax.random.PRNGKey(0))
     rng = np.random.default_rng(0)
-    batch = {"left": rng.integers(0, 256, (2, 64, 128, 3), dtype=np.uint8),
-             "right": rng.integers(0, 256, (2, 64, 128, 3), dtype=np.uint8),
-             "disp": rng.uniform(1, 40, (2, 64, 128)).astype(np.float32),
-             "valid": np.ones((2, 64, 128), bool)}
+    batch = {"left": rng.integers(0, 256, (2, 64, 64, 3), dtype=np.uint8),
+             "right": rng.integers(0, 256, (2, 64, 64, 3), dtype=np.uint8),
+             "disp": rng.uniform(1, 40, (2, 64, 64)).astype(np.float32),
+             "valid": np.ones((2, 64, 64), bool)}
 
     def loss_and_grad(params, stats, batch):
         return jax.value_and_grad(step_lib.compute_loss, has_aux=True)(
