@@ -33,10 +33,10 @@ def test_removed_options_read_at_the_kept_value_and_are_refused_at_another():
 
 def test_a_weights_folder_and_a_config_file_that_name_removed_options(tmp_path):
     # weights written before the removal (their config.json has every option) load
-    with open(os.path.join(REPO, "weights", "small_real", "config.json")) as f:
+    with open(os.path.join(REPO, "weights", "small_synthetic", "config.json")) as f:
         saved = json.load(f)
     assert saved["model"]["cond_warp"] is False and "train_sampler_chain" in saved["diffusion"]
-    _, config = load_weights(os.path.join(REPO, "weights", "small_real"))
+    _, config = load_weights(os.path.join(REPO, "weights", "small_synthetic"))
     assert "cond_warp" not in config.model
     # a user's config file that sets a removed option at its kept value reads, else refused
     cfg = tmp_path / "mine.py"

@@ -13,7 +13,7 @@ from stereodiff_jax import export, inference
 from stereodiff_jax.config import load_config
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-H, W = 70, 130  # pads to 128 x 192
+H, W = 50, 100  # pads to 64 x 128, as the any-size test's pair: one predict program for both
 
 LOADER = r"""
 import json, sys
@@ -79,7 +79,7 @@ def test_metadata_and_input_errors(exported):
     with open(path + ".json") as f:
         meta = json.load(f)
     assert meta == export.read_metadata(path)
-    assert (meta["padded_height"], meta["padded_width"]) == (128, 192)
+    assert (meta["padded_height"], meta["padded_width"]) == (64, 128)
     assert meta["num_steps"] == 2 and meta["indices"] == [0, 800]
     assert meta["platforms"] == ["cpu", "cuda"] and meta["jax_version"] == jax.__version__
     assert meta["eval_seed"] == int(config.diffusion.eval_seed)
@@ -87,11 +87,11 @@ def test_metadata_and_input_errors(exported):
     assert set(run.exported.platforms) == {"cpu", "cuda"}
     with pytest.raises(ValueError, match=r"left must be uint8 \[B, H, W, 3\], got dtype float32"):
         run(left[None].astype(np.float32), right[None])
-    with pytest.raises(ValueError, match=r"got shape \(70, 130, 3\)"):
+    with pytest.raises(ValueError, match=r"got shape \(50, 100, 3\)"):
         run(left, right)
-    with pytest.raises(ValueError, match=r"pad to 192 x 128 .* got 200 x 70.*--height 70 "
+    with pytest.raises(ValueError, match=r"pad to 128 x 64 .* got 200 x 50.*--height 50 "
                                          r"--width 200"):
-        big = np.zeros((1, 70, 200, 3), np.uint8)
+        big = np.zeros((1, 50, 200, 3), np.uint8)
         run(big, big)
     os.rename(path + ".json", path + ".bak")
     try:
