@@ -28,6 +28,7 @@ from stereodiff_jax.models.stereodiffuer import (
     init_model_variables,
 )
 from stereodiff_jax.diffusion.sampler import reverse_sample
+from stereodiff_jax.runtime import host_memory
 
 
 @dataclasses.dataclass
@@ -150,7 +151,7 @@ def check_image_array(img, name: str) -> np.ndarray:
 
 def available_memory_bytes(device=None) -> Optional[int]:
     """Free memory of `device`: the allocator's limit minus use on accelerators, the host's
-    available RAM on CPU; None when unknown."""
+    available RAM plus what this process's malloc holds free on CPU; None when unknown."""
     device = device or jax.devices()[0]
     try:
         stats = device.memory_stats()
@@ -159,15 +160,18 @@ def available_memory_bytes(device=None) -> Optional[int]:
     if stats and "bytes_limit" in stats:
         return int(stats["bytes_limit"]) - int(stats.get("bytes_in_use", 0))
     if device.platform == "cpu":
+        # what malloc holds free in this process (runtime/host_memory.py keeps freed XLA
+        # buffers there) is taken before the host's memory: it counts as available too
+        retained = host_memory.retained_free_bytes()
         try:  # MemAvailable counts reclaimable page cache, which free pages do not
             with open("/proc/meminfo") as f:
                 for line in f:
                     if line.startswith("MemAvailable:"):
-                        return int(line.split()[1]) * 1024
+                        return int(line.split()[1]) * 1024 + retained
         except (OSError, ValueError, IndexError):
             pass
         try:
-            return int(os.sysconf("SC_AVPHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
+            return int(os.sysconf("SC_AVPHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE")) + retained
         except (ValueError, OSError, AttributeError):
             return None
     return None

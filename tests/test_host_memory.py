@@ -55,7 +55,7 @@ for _ in range(48):
     faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - r0)
     del y
 print(json.dumps({"applied": host_memory.applied, "faults": faults, "at_import": at_import,
-                  "configured": configured}))
+                  "configured": configured, "retained": host_memory.retained_free_bytes()}))
 """
 
 
@@ -90,3 +90,8 @@ def test_large_buffers_are_reused_instead_of_faulted_in_on_every_call():
     # 12 of 23), then the calls reuse its pages: most of 48 calls fault nothing.
     assert min(off["faults"][1:]) > pages // 2, off
     assert statistics.median(on["faults"][1:]) < pages // 20, on
+    # The freed outputs stay in the heap with the settings (the memory checks of predict
+    # count them as available, inference.available_memory_bytes), and are unmapped without.
+    out_bytes = 32 * 1024 * 1024 * 4
+    assert on["retained"] >= out_bytes and off["retained"] < out_bytes, (on["retained"],
+                                                                         off["retained"])

@@ -16,7 +16,9 @@ Three settings, through `mallopt`, keep that memory in the process instead:
                          ("-1 disables trimming completely", mallopt(3)).
 The next calls then reuse the same pages: no faults, and the step is faster by about the
 system time it saved (benchmarks/compare_pytorch.py, variants "onednn" and "onednn_glibc").
-The costs: freed memory stays resident until the process exits, and the heap grows to room
+The costs: freed memory stays resident until the process exits (it counts as used in the
+host's MemAvailable, so `retained_free_bytes` reports it for memory checks that read that),
+and the heap grows to room
 for several buffers before it reuses freed ones, so the peak RSS grows (the same
 stereo-part training steps, maximum RSS over a process that compiles and runs the step:
 1,313 vs 1,238 MiB in the small config, 6,686 vs 4,491 MiB in the full config at 256 x 512,
@@ -108,3 +110,24 @@ def apply_defaults(environ=os.environ) -> dict:
         if mallopt(param, value) == 1:
             applied[name] = value
     return dict(applied)
+
+
+def retained_free_bytes() -> int:
+    """Bytes this process's malloc holds free for reuse (glibc's mallinfo2 `fordblks`): with
+    trimming off (above) memory freed by earlier XLA calls stays here, and the host's
+    MemAvailable no longer counts it although the next allocation takes it first. 0 where
+    unknown (not glibc, or a glibc older than 2.33)."""
+    try:
+        import ctypes
+
+        class _MallInfo2(ctypes.Structure):
+            _fields_ = [(name, ctypes.c_size_t) for name in (
+                "arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks",
+                "uordblks", "fordblks", "keepcost")]
+
+        libc = ctypes.CDLL(None)
+        mallinfo2 = libc.mallinfo2
+    except (OSError, AttributeError):
+        return 0
+    mallinfo2.argtypes, mallinfo2.restype = (), _MallInfo2
+    return int(mallinfo2().fordblks)
