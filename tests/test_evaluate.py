@@ -133,8 +133,8 @@ def test_uncertainty_outputs_in_dataset_and_own_pair_modes(tmp_path):
     evaluate.main(["--config", SMOKE, "--left", str(tmp_path / "l.png"), "--right",
                    str(tmp_path / "r.png"), "--steps", "1", "--uncertainty", "2",
                    "--out", str(tmp_path / "own")])
-    sd = io.read_pfm(tmp_path / "own" / "uncertainty.pfm")
-    assert sd.shape == (64, 128) and np.isfinite(sd).all() and (sd >= 0).all()
+    u = io.read_pfm(tmp_path / "own" / "uncertainty.pfm")  # the default: 1 - confidence
+    assert u.shape == (64, 128) and np.isfinite(u).all() and (u >= 0).all() and (u <= 1).all()
     assert io.read_image(tmp_path / "own" / "uncertainty_color.png").shape == (64, 128, 3)
     # the other maps: abs(refined - initial) is what the two disparity files differ by
     own = ["--config", SMOKE, "--left", str(tmp_path / "l.png"), "--right",
@@ -144,6 +144,9 @@ def test_uncertainty_outputs_in_dataset_and_own_pair_modes(tmp_path):
                   - io.read_pfm(tmp_path / "own2" / "initial.pfm"))
     np.testing.assert_allclose(io.read_pfm(tmp_path / "own2" / "uncertainty.pfm"), diff,
                                atol=1e-5)
+    evaluate.main(own + ["--uncertainty", "2", "--uncertainty_map", "spread"])
+    sd = io.read_pfm(tmp_path / "own2" / "uncertainty.pfm")
+    assert sd.shape == (64, 128) and np.isfinite(sd).all() and (sd >= 0).all()
     with pytest.raises(SystemExit, match="K >= 2"):
         evaluate.main(own + ["--uncertainty", "1", "--uncertainty_map", "spread"])
 

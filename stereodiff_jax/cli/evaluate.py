@@ -75,9 +75,11 @@ def _parse(argv):
                          "mean; dataset mode adds AUSE / sparsification of the seed spread, "
                          "1 - confidence and abs(refined - initial); own-pair mode writes "
                          "uncertainty.pfm (--uncertainty_map) and uncertainty_color.png")
-    ap.add_argument("--uncertainty_map", choices=sorted(UNCERTAINTY_MAPS), default="spread",
-                    help="what own-pair mode writes as uncertainty.pfm: the seed spread (px), "
-                         "1 - confidence, or abs(refined - initial) (px)")
+    ap.add_argument("--uncertainty_map", choices=sorted(UNCERTAINTY_MAPS), default="confidence",
+                    help="what own-pair mode writes as uncertainty.pfm: 1 - confidence (the "
+                         "default: it ranks the real set's errors best, AUSE EPE 0.51 px "
+                         "against 0.99 for the seed spread with weights/small_real), the seed "
+                         "spread (px, needs K >= 2) or abs(refined - initial) (px)")
     ap.add_argument("--out", default="runs/eval")
     return ap.parse_args(argv)
 
