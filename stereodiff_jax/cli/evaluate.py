@@ -78,7 +78,7 @@ def _parse(argv):
     ap.add_argument("--uncertainty_map", choices=sorted(UNCERTAINTY_MAPS), default="confidence",
                     help="what own-pair mode writes as uncertainty.pfm: 1 - confidence (the "
                          "default: it ranks the real set's errors best, AUSE EPE 0.51 px "
-                         "against 0.99 for the seed spread with weights/small_real), the seed "
+                         "against 0.99 for the seed spread, real weights of step 2630), the seed "
                          "spread (px, needs K >= 2) or abs(refined - initial) (px)")
     ap.add_argument("--out", default="runs/eval")
     return ap.parse_args(argv)
