@@ -35,6 +35,7 @@ later help nothing (a warning then says so).
 
 from __future__ import annotations
 
+import functools
 import os
 import sys
 import warnings
@@ -112,11 +113,9 @@ def apply_defaults(environ=os.environ) -> dict:
     return dict(applied)
 
 
-def retained_free_bytes() -> int:
-    """Bytes this process's malloc holds free for reuse (glibc's mallinfo2 `fordblks`): with
-    trimming off (above) memory freed by earlier XLA calls stays here, and the host's
-    MemAvailable no longer counts it although the next allocation takes it first. 0 where
-    unknown (not glibc, or a glibc older than 2.33)."""
+@functools.lru_cache(maxsize=None)
+def _mallinfo2():
+    """glibc's mallinfo2 with its result type, looked up once; None where it is missing."""
     try:
         import ctypes
 
@@ -125,9 +124,17 @@ def retained_free_bytes() -> int:
                 "arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks",
                 "uordblks", "fordblks", "keepcost")]
 
-        libc = ctypes.CDLL(None)
-        mallinfo2 = libc.mallinfo2
+        fn = ctypes.CDLL(None).mallinfo2
     except (OSError, AttributeError):
-        return 0
-    mallinfo2.argtypes, mallinfo2.restype = (), _MallInfo2
-    return int(mallinfo2().fordblks)
+        return None
+    fn.argtypes, fn.restype = (), _MallInfo2
+    return fn
+
+
+def retained_free_bytes() -> int:
+    """Bytes this process's malloc holds free for reuse (glibc's mallinfo2 `fordblks`): with
+    trimming off (above) memory freed by earlier XLA calls stays here, and the host's
+    MemAvailable no longer counts it although the next allocation takes it first. 0 where
+    unknown (not glibc, or a glibc older than 2.33)."""
+    fn = _mallinfo2()
+    return 0 if fn is None else int(fn().fordblks)
