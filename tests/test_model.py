@@ -13,6 +13,7 @@ from stereodiff_jax.models.regression import denormalize_disparity, normalize_di
 from stereodiff_jax.models.stereodiffuer import (
     StereoDiffuer,
     StereoOutputs,
+    abstract_variables,
 )
 
 H, W = 64, 128
@@ -77,8 +78,7 @@ def test_outputs_have_one_structure_and_the_documented_shapes(config):
     cfg = model_config(config)
     model = StereoDiffuer(cfg)
     x = jnp.zeros((2, H, W, 3))
-    variables = jax.jit(lambda k: model.init(k, x, x, method=StereoDiffuer.init_all))(
-        jax.random.PRNGKey(0))
+    variables = abstract_variables(cfg, H, W, batch=2)  # shapes only: nothing compiles
     ev = jax.eval_shape(lambda v: model.apply(v, x, x, train=False), variables)
     tr, _ = jax.eval_shape(lambda v: model.apply(v, x, x, train=True, mutable=["batch_stats"]),
                            variables)
@@ -92,7 +92,7 @@ def test_outputs_have_one_structure_and_the_documented_shapes(config):
     assert ev.saliency.shape == (2, H // 4, W // 4, cfg.channels[3])
     assert ev.guided.shape == ev.disp_init.shape if cfg.cond_dini_guided else ev.guided is None
     with pytest.raises(ValueError, match="multiple of 64"):
-        model.apply(variables, x[:, :60], x[:, :60])
+        jax.eval_shape(lambda v: model.apply(v, x[:, :60], x[:, :60]), variables)
 
 
 def test_overfits_a_fixed_batch_and_compiles_once(fit):

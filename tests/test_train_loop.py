@@ -266,7 +266,9 @@ def test_evaluate_tool_on_a_trained_step_folder(full, tmp_path):
     """`stereodiff-evaluate --checkpoint <workdir>/checkpoints/6` on one's own pair, from a
     folder that is not the repository."""
     rng = np.random.default_rng(3)
-    img = rng.integers(0, 256, (70, 130, 3), np.uint8)
+    # 50 x 100 pads to 64 x 128 and the tool predicts with 2 steps, as the round-trip test
+    # below does: one predict program for both (the session's compilation cache)
+    img = rng.integers(0, 256, (50, 100, 3), np.uint8)
     from stereodiff_jax.data import io
 
     io.write_image(tmp_path / "l.png", img)
@@ -277,7 +279,7 @@ def test_evaluate_tool_on_a_trained_step_folder(full, tmp_path):
                        text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]
     d = io.read_pfm(tmp_path / "out" / "disparity.pfm")
-    assert d.shape == (70, 130) and np.isfinite(d).all()
+    assert d.shape == (50, 100) and np.isfinite(d).all()
 
 
 def test_non_finite_state_stops_without_saving(full, tmp_path):

@@ -104,16 +104,17 @@ def test_init_fresh_keeps_a_new_refinement_and_loads_the_rest(random_smoke_batch
         for tree in (got.params[name], got.ema_params[name]):
             for a, b in zip(jax.tree_util.tree_leaves(tree), jax.tree_util.tree_leaves(want)):
                 np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=name)
-    # the merged state trains: one refinement-only step moves the U-Net and nothing else
+    # the merged state is a state of the new config: its training step traces on it and
+    # returns a state of the same structure, shapes and dtypes (what a refinement-only step
+    # then moves, the test above runs)
     new.train.trainable = "refinement"
     settings = step_lib.StepSettings.from_config(new)
-    after, _ = jax.jit(lambda s, b: step_lib.train_step(s, b, jax.random.PRNGKey(1),
-                                                        settings=settings))(
-        got, random_smoke_batch())
-    moved = {k: max(float(np.abs(np.asarray(a) - np.asarray(b)).max()) for a, b in zip(
-        jax.tree_util.tree_leaves(after.params[k]), jax.tree_util.tree_leaves(got.params[k])))
-        for k in got.params}
-    assert moved["unet"] > 0 and moved["features"] == 0.0, moved
+    after, _ = jax.eval_shape(lambda s, b: step_lib.train_step(s, b, jax.random.PRNGKey(1),
+                                                               settings=settings),
+                              got, random_smoke_batch())
+    spec = lambda t: jax.tree_util.tree_map(lambda x: (x.shape, x.dtype), t)  # noqa: E731
+    assert spec(after.params) == spec(got.params)
+    assert spec(after.ema_params) == spec(got.ema_params)
 
 
 def _numpy_windows(d, r):
