@@ -73,9 +73,10 @@ def random_smoke_batch():
 LEAN = {"scales": 1, "cond_dini_guided": False, "conv3d_impl": "lax"}
 # What the tests of the training loop and the tools use, where nothing depends on the network
 # (checkpoints, resume, two processes, the tools' plumbing): LEAN without SAP and the
-# cross-attention and with a one-level U-Net; its training step compiles in about 70 % of
-# LEAN's time.
-MACHINERY = {**LEAN, "condition": "dini_only", "attention": "none", "unet_mults": (1,)}
+# cross-attention and with a U-Net of two levels of one width; its training step compiles in
+# about 70 % of LEAN's time. (With one level the U-Net's self-attention runs over every
+# pixel: a 64 x 128 predict took 5.2 s instead of 0.5 s, a step 1.7 s instead of 0.7 s.)
+MACHINERY = {**LEAN, "condition": "dini_only", "attention": "none", "unet_mults": (1, 1)}
 
 
 def lean_smoke_config():

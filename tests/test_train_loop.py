@@ -266,15 +266,16 @@ def test_evaluate_tool_on_a_trained_step_folder(full, tmp_path):
     """`stereodiff-evaluate --checkpoint <workdir>/checkpoints/6` on one's own pair, from a
     folder that is not the repository."""
     rng = np.random.default_rng(3)
-    # 50 x 100 pads to 64 x 128 and the tool predicts with 2 steps, as the round-trip test
-    # below does: one predict program for both (the session's compilation cache)
+    # 50 x 100 pads to 64 x 128 and the tool predicts with 4 steps, as the round-trip and
+    # learning-curve tests below do: one predict program for the three (the session's
+    # compilation cache)
     img = rng.integers(0, 256, (50, 100, 3), np.uint8)
     from stereodiff_jax.data import io
 
     io.write_image(tmp_path / "l.png", img)
     io.write_image(tmp_path / "r.png", np.roll(img, -4, axis=1))
     r = subprocess.run([EVALUATE_TOOL, "--checkpoint", str(full / "checkpoints" / "6"),
-                        "--left", "l.png", "--right", "r.png", "--steps", "2", "--out", "out"],
+                        "--left", "l.png", "--right", "r.png", "--steps", "4", "--out", "out"],
                        cwd=tmp_path, env=_env(), capture_output=True,
                        text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]
@@ -351,10 +352,10 @@ def test_shipped_weights_round_trip_and_diagnose(full, tmp_path):
     assert info["step"] == 6 and info["data"] == "smoke" and info["num_parameters"] > 0
 
     full = evaluate.main(["--checkpoint", str(out), "--dataset", "synthetic", "--max_pairs", "1",
-                          "--steps", "2", "--diagnose", "--num_figures", "0", "--no_sgbm",
+                          "--steps", "4", "--diagnose", "--num_figures", "0", "--no_sgbm",
                           "--out", str(tmp_path / "eval")])
     d = full["synthetic"]["diagnostics"]
-    assert [t["index"] for t in d["trajectory_epe"]] == [800, 0]
+    assert [t["index"] for t in d["trajectory_epe"]] == [800, 355, 88, 0]
     assert d["trajectory_epe"][-1]["epe"] == pytest.approx(d["epe"]["refined"]["all"], rel=1e-5)
     assert d["epe"]["refined"]["all"] == pytest.approx(full["synthetic"]["refined"]["epe"],
                                                        rel=1e-4)
