@@ -9,6 +9,7 @@ import jax
 import numpy as np
 import pytest
 
+from conftest import MACHINERY
 from stereodiff_jax import export, inference
 from stereodiff_jax.config import load_config
 
@@ -33,7 +34,10 @@ print(json.dumps({"models_imported": any(m.startswith("stereodiff_jax.models") f
 
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
+    # the export's plumbing does not depend on the network: conftest.MACHINERY's smaller one
     config = load_config("smoke")
+    for k, v in MACHINERY.items():
+        config.model[k] = v
     variables = inference.init_variables(config, jax.random.PRNGKey(0))
     # the U-Net's last conv starts at zero (refined = initial); make the sampler matter
     rng = np.random.default_rng(0)
