@@ -13,7 +13,7 @@ from stereodiff_jax.data import io
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
-SMOKE = os.path.join(REPO, "configs", "smoke.py")
+SMOKE = os.path.join(REPO, "tests", "evaluate_config.py")  # smoke + conftest.MACHINERY
 
 
 # The tests below share four compiled predict programs (one per padded size, step count,
