@@ -17,7 +17,8 @@ STEPS = 10
 # float32): the relative difference of a step's loss grew from 0.09 % at step 1 to at most
 # 5.0 % (step 12), mean 1.2 %; the bounds leave room for other backends' rounding. The test
 # trains the lean smoke config (conftest.LEAN: one scale, no guided cue, XLA's 3-D
-# convolutions; half the compile) on 64 x 64 crops for 10 steps: at most 2.5 %, mean 0.5 %.
+# convolutions; half the compile) with the U-Net's two levels at one width on 64 x 64 crops
+# for 10 steps: at most 3.1 %, mean 0.6 %.
 LOSS_MAX_REL = 0.10
 LOSS_MEAN_REL = 0.03
 
@@ -26,6 +27,8 @@ def _config(dtype, lean=False):
     """The smoke config (`lean`: conftest.lean_smoke_config); "bfloat16" is gpu_check's
     24 GB setting (bfloat16 + remat; remat changes memory, not the arithmetic)."""
     c = lean_smoke_config() if lean else load_config("configs/smoke.py")
+    if lean:  # the U-Net's second level at the first one's width: a fifth less compile
+        c.model.unet_mults = (1, 1)
     c.model.compute_dtype = dtype
     c.model.remat = dtype == "bfloat16"
     c.train.num_steps = STEPS
