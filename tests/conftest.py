@@ -79,15 +79,20 @@ LEAN = {"scales": 1, "cond_dini_guided": False, "conv3d_impl": "lax"}
 MACHINERY = {**LEAN, "condition": "dini_only", "attention": "none", "unet_mults": (1, 1)}
 
 
-def lean_smoke_config():
-    """The smoke config with LEAN's model fields."""
+def smoke_config_with(fields):
+    """The smoke config with the given model fields (LEAN, MACHINERY, ...)."""
     from stereodiff_jax.config import load_config
 
     c = load_config(os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
                                  "configs", "smoke.py"))
-    for k, v in LEAN.items():
+    for k, v in fields.items():
         c.model[k] = v
     return c
+
+
+def lean_smoke_config():
+    """The smoke config with LEAN's model fields."""
+    return smoke_config_with(LEAN)
 
 
 @pytest.fixture

@@ -13,7 +13,7 @@ from stereodiff_jax.data import io
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
-SMOKE = os.path.join(REPO, "tests", "evaluate_config.py")  # smoke + conftest.MACHINERY
+NET_CONFIG = os.path.join(REPO, "tests", "evaluate_config.py")  # smoke + conftest.MACHINERY
 
 
 # The tests below share four compiled predict programs (one per padded size, step count,
@@ -26,7 +26,7 @@ def test_own_pair_mode_writes_every_output(tmp_path):
     io.write_image(tmp_path / "l.png", left)
     io.write_image(tmp_path / "r.png", np.roll(left, -3, axis=1))
     out = tmp_path / "out"
-    evaluate.main(["--config", SMOKE, "--left", str(tmp_path / "l.png"), "--right",
+    evaluate.main(["--config", NET_CONFIG, "--left", str(tmp_path / "l.png"), "--right",
                    str(tmp_path / "r.png"), "--out", str(out), "--steps", "1"])
     refined = io.read_pfm(out / "disparity.pfm")
     initial = io.read_pfm(out / "initial.pfm")
@@ -41,12 +41,12 @@ def test_own_pair_size_mismatch_is_reported(tmp_path):
     io.write_image(tmp_path / "l.png", np.zeros((10, 12, 3), np.uint8))
     io.write_image(tmp_path / "r.png", np.zeros((10, 11, 3), np.uint8))
     with pytest.raises(io.StereoIOError, match="sizes differ"):
-        evaluate.main(["--config", SMOKE, "--left", str(tmp_path / "l.png"), "--right",
+        evaluate.main(["--config", NET_CONFIG, "--left", str(tmp_path / "l.png"), "--right",
                        str(tmp_path / "r.png"), "--out", str(tmp_path / "o")])
 
 
 def test_dataset_report_structure(tmp_path):
-    full = evaluate.main(["--config", SMOKE, "--dataset", "synthetic", "--max_pairs", "1",
+    full = evaluate.main(["--config", NET_CONFIG, "--dataset", "synthetic", "--max_pairs", "1",
                           "--out", str(tmp_path), "--steps", "1", "--num_figures", "1"])
     with open(tmp_path / "report.json") as f:
         saved = json.load(f)
@@ -69,7 +69,7 @@ def test_kitti_submission_export(tmp_path):
             cv2.imwrite(str(root / "testing" / sub / f"{i:06d}_10.png"),
                         np.random.default_rng(i).integers(0, 256, (h, w, 3), dtype=np.uint8))
     sub_dir = tmp_path / "submission"
-    evaluate.main(["--config", SMOKE, "--dataset", "kitti2015", "--root", str(root), "--split",
+    evaluate.main(["--config", NET_CONFIG, "--dataset", "kitti2015", "--root", str(root), "--split",
                    "test", "--kitti_submission", str(sub_dir), "--steps", "1"])
     for i, (h, w) in sizes.items():
         raw = cv2.imread(str(sub_dir / "disp_0" / f"{i:06d}_10.png"), cv2.IMREAD_UNCHANGED)
@@ -96,7 +96,7 @@ def test_ground_truth_beyond_max_disp_and_ndisp_are_reported():
                                          ("--max_pairs", "0"), ("--steps", "four")])
 def test_non_positive_counts_are_refused(flag, value, capsys):
     with pytest.raises(SystemExit):
-        evaluate.main(["--config", SMOKE, "--dataset", "synthetic", flag, value])
+        evaluate.main(["--config", NET_CONFIG, "--dataset", "synthetic", flag, value])
     assert flag in capsys.readouterr().err
 
 
@@ -117,7 +117,7 @@ def test_packaged_configs_are_found_by_name_from_any_folder(tmp_path, monkeypatc
 
 
 def test_uncertainty_outputs_in_dataset_and_own_pair_modes(tmp_path):
-    full = evaluate.main(["--config", SMOKE, "--dataset", "synthetic", "--max_pairs", "1",
+    full = evaluate.main(["--config", NET_CONFIG, "--dataset", "synthetic", "--max_pairs", "1",
                           "--steps", "1", "--num_figures", "0", "--no_sgbm", "--uncertainty", "2",
                           "--out", str(tmp_path / "ds")])
     u = full["synthetic"]["uncertainty"]
@@ -130,14 +130,14 @@ def test_uncertainty_outputs_in_dataset_and_own_pair_modes(tmp_path):
     img = rng.integers(0, 256, (64, 128, 3), np.uint8)  # the synthetic pairs' size: same program
     io.write_image(tmp_path / "l.png", img)
     io.write_image(tmp_path / "r.png", np.roll(img, -3, axis=1))
-    evaluate.main(["--config", SMOKE, "--left", str(tmp_path / "l.png"), "--right",
+    evaluate.main(["--config", NET_CONFIG, "--left", str(tmp_path / "l.png"), "--right",
                    str(tmp_path / "r.png"), "--steps", "1", "--uncertainty", "2",
                    "--out", str(tmp_path / "own")])
     u = io.read_pfm(tmp_path / "own" / "uncertainty.pfm")  # the default: 1 - confidence
     assert u.shape == (64, 128) and np.isfinite(u).all() and (u >= 0).all() and (u <= 1).all()
     assert io.read_image(tmp_path / "own" / "uncertainty_color.png").shape == (64, 128, 3)
     # the other maps: abs(refined - initial) is what the two disparity files differ by
-    own = ["--config", SMOKE, "--left", str(tmp_path / "l.png"), "--right",
+    own = ["--config", NET_CONFIG, "--left", str(tmp_path / "l.png"), "--right",
            str(tmp_path / "r.png"), "--steps", "1", "--out", str(tmp_path / "own2")]
     evaluate.main(own + ["--uncertainty", "2", "--uncertainty_map", "refinement"])
     diff = np.abs(io.read_pfm(tmp_path / "own2" / "disparity.pfm")
@@ -165,7 +165,7 @@ def test_real_set_mode_rescales_and_reports_means_over_pairs(tmp_path):
         io.write_pfm(f / "disp0GT.pfm", d)
         (f / "meta.json").write_text(json.dumps({"dataset": ds}))
     out = tmp_path / "out"
-    full = evaluate.main(["--config", SMOKE, "--dataset", "real", "--root", str(tmp_path / "real"),
+    full = evaluate.main(["--config", NET_CONFIG, "--dataset", "real", "--root", str(tmp_path / "real"),
                           "--out", str(out), "--steps", "1", "--num_figures", "0"])
     rep = full["real"]
     pairs = {r["id"]: r for r in rep["details"]["per_pair"]}
@@ -180,4 +180,4 @@ def test_real_set_mode_rescales_and_reports_means_over_pairs(tmp_path):
     text = (out / "report.md").read_text()
     assert "| all | 2 | refined |" in text and "| far | 0.501 |" in text
     with pytest.raises(SystemExit, match="needs --root"):
-        evaluate.main(["--config", SMOKE, "--dataset", "real"])
+        evaluate.main(["--config", NET_CONFIG, "--dataset", "real"])

@@ -9,9 +9,8 @@ import jax
 import numpy as np
 import pytest
 
-from conftest import MACHINERY
+from conftest import MACHINERY, smoke_config_with
 from stereodiff_jax import export, inference
-from stereodiff_jax.config import load_config
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 H, W = 50, 100  # pads to 64 x 128, as the any-size test's pair: one predict program for both
@@ -35,9 +34,7 @@ print(json.dumps({"models_imported": any(m.startswith("stereodiff_jax.models") f
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
     # the export's plumbing does not depend on the network: conftest.MACHINERY's smaller one
-    config = load_config("smoke")
-    for k, v in MACHINERY.items():
-        config.model[k] = v
+    config = smoke_config_with(MACHINERY)
     variables = inference.init_variables(config, jax.random.PRNGKey(0))
     # the U-Net's last conv starts at zero (refined = initial); make the sampler matter
     rng = np.random.default_rng(0)
