@@ -48,40 +48,49 @@ def _batches(n):
     return out
 
 
+def _curve(dtype):
+    """STEPS steps of the lean config in `dtype` on the same batches and keys: (losses, state).
+    The initialiser ignores compute dtype and remat, so both curves start from the same
+    values and the second one reads the first one's initialiser from the compilation cache."""
+    c = _config(dtype, lean=True)
+    settings = step_lib.StepSettings.from_config(c)
+    state = step_lib.create_train_state(c, jax.random.PRNGKey(0))
+    step = step_lib.jit_train_step(settings)
+    losses = []
+    for b in _batches(STEPS):
+        state, m = step(state, b, jax.random.PRNGKey(1))
+        losses.append(float(m["loss"]))
+    return np.asarray(losses), state
+
+
+# One fixture per curve: each compiles one training step.
 @pytest.fixture(scope="module")
-def curves():
-    batches = _batches(STEPS)
-    result = {}
-    for dtype in ("float32", "bfloat16"):
-        c = _config(dtype, lean=True)
-        settings = step_lib.StepSettings.from_config(c)
-        state = step_lib.create_train_state(c, jax.random.PRNGKey(0))
-        step = step_lib.jit_train_step(settings)
-        losses = []
-        for i, b in enumerate(batches):
-            state, m = step(state, b, jax.random.PRNGKey(1))
-            losses.append(float(m["loss"]))
-        result[dtype] = (np.asarray(losses), state)
-    return result
+def bfloat16_curve():
+    return _curve("bfloat16")
 
 
-def test_bfloat16_training_follows_the_float32_loss_curve(curves):
-    f32, _ = curves["float32"]
-    bf16, _ = curves["bfloat16"]
+@pytest.fixture(scope="module")
+def float32_curve():
+    return _curve("float32")
+
+
+def test_bfloat16_keeps_parameters_and_optimiser_state_float32(bfloat16_curve):
+    _, state = bfloat16_curve
+    leaves = jax.tree_util.tree_leaves((state.params, state.opt_state, state.ema_params))
+    floats = [x for x in leaves if jnp.issubdtype(x.dtype, jnp.floating)]
+    assert floats and all(x.dtype == jnp.float32 for x in floats)
+
+
+def test_bfloat16_training_follows_the_float32_loss_curve(bfloat16_curve, float32_curve):
+    bf16, _ = bfloat16_curve
+    f32, _ = float32_curve
     assert np.all(np.isfinite(bf16))
     rel = np.abs(bf16 - f32) / np.abs(f32)
     print("relative loss differences", np.round(rel, 4).tolist(), "max", rel.max(), "mean", rel.mean())
     assert rel.max() < LOSS_MAX_REL, rel
     assert rel.mean() < LOSS_MEAN_REL, rel
-    # and it learns: the loss falls over the 20 steps as float32's does
+    # and it learns: the loss falls over the steps as float32's does
     assert bf16[-5:].mean() < bf16[:5].mean()
-
-
-def test_bfloat16_keeps_parameters_and_optimiser_state_float32(curves):
-    _, state = curves["bfloat16"]
-    leaves = jax.tree_util.tree_leaves((state.params, state.opt_state, state.ema_params))
-    floats = [x for x in leaves if jnp.issubdtype(x.dtype, jnp.floating)]
-    assert floats and all(x.dtype == jnp.float32 for x in floats)
 
 
 def test_bfloat16_runs_convolutions_in_bfloat16_and_the_sampler_in_float32():

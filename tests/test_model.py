@@ -16,7 +16,9 @@ from stereodiff_jax.models.stereodiffuer import (
     abstract_variables,
 )
 
-H, W = 64, 128
+# 64 x 64, the smallest size the smoke config takes: the fixture's 28 steps run in 5.6 s
+# against 11.8 s at 64 x 128 (one-off script, nothing else running).
+H, W = 64, 64
 
 
 def _pair(seed=0, shift=8):
@@ -27,10 +29,10 @@ def _pair(seed=0, shift=8):
     left = tex[:, :W].copy()
     right = tex[:, shift : shift + W].copy()  # right(x) = left(x + shift)
     # a foreground box at twice the disparity, pasted consistently into both views
-    box = rng.integers(0, 256, (24, 40, 3)).astype(np.uint8)
-    left[20:44, 60:100] = box
-    right[20:44, 60 - 2 * shift : 100 - 2 * shift] = box
-    disp[20:44, 60:100] = 2.0 * shift
+    box = rng.integers(0, 256, (24, 24, 3)).astype(np.uint8)
+    left[20:44, 28:52] = box
+    right[20:44, 28 - 2 * shift : 52 - 2 * shift] = box
+    disp[20:44, 28:52] = 2.0 * shift
     return left, right, disp
 
 
@@ -85,7 +87,7 @@ def test_outputs_have_one_structure_and_the_documented_shapes(config):
     assert isinstance(ev, StereoOutputs)
     assert jax.tree_util.tree_structure(ev) == jax.tree_util.tree_structure(tr)
     assert ev.disp_init.shape == (3, 2, H, W)
-    assert [c.shape for c in ev.confidence] == [(2, 4, 8), (2, 8, 16), (2, 16, 32)]
+    assert [c.shape for c in ev.confidence] == [(2, 4, 4), (2, 8, 8), (2, 16, 16)]
     assert ev.condition.shape == (3, 2, H, W, cfg.cond_channels + 3 * cfg.cond_image
                                   + len(cfg.detail_radii) * cfg.cond_dini_detail
                                   + cfg.cond_dini_guided + 1)
@@ -98,7 +100,9 @@ def test_outputs_have_one_structure_and_the_documented_shapes(config):
 def test_overfits_a_fixed_batch_and_compiles_once(fit):
     _, losses, m, _ = fit
     assert np.all(np.isfinite(losses))
-    # loss at the last step at least 5x below the first (measured: ~30x within 25 steps)
+    # loss at the last step at least 5x below the first (measured: 37.4 -> 2.69, 14x, and
+    # epe_init 0.89 px on the 64 x 64 pair)
+    print(f"loss {losses[0]:.4f} -> {losses[-1]:.4f}, epe_init {float(m['epe_init']):.3f} px")
     assert losses[-1] * 5 <= losses[0], losses
     assert float(m["epe_init"]) < 4.0
 
@@ -158,6 +162,7 @@ def test_k_samples_one_program_one_stereo_pass(config, fit, monkeypatch):
     np.testing.assert_array_equal(k4.refined, again.refined)
     sd = k4.samples_std
     assert sd.shape == (H, W) and np.isfinite(sd).all() and (sd >= 0).all()
+    print(f"K = 4 spread: max {sd.max():.4f} px")
     assert sd.max() > 1e-3  # the fitted U-Net listens to its start noise
     key = jax.random.PRNGKey(int(config.diffusion.eval_seed))
     same = inference.predict(variables, l, r, config=config, num_steps=2,
@@ -202,7 +207,8 @@ def test_predict_after_fitting_refines_toward_ground_truth(config, fit, batch):
     pred = inference.predict(variables, l, r, config=config, num_steps=2)
     assert pred.refined.shape == (H, W)
     epe_init = np.abs(pred.initial - d).mean()
-    assert epe_init < 6.0  # the stereo part learned the pair (it starts near 20 px)
+    print(f"predict after fitting: initial EPE {epe_init:.3f} px")
+    assert epe_init < 6.0  # the stereo part learned the pair (measured: 0.89 px)
 
 
 @pytest.mark.parametrize("overrides", [{"refine_stride": 2}, {"remat": True},
@@ -272,16 +278,17 @@ def test_refinement_listens_to_y_and_to_the_condition_after_fitting(config, fit,
                               batch)
     zeros = jnp.zeros_like(gt_n)
     moved = float(jnp.mean(jnp.abs(f(gt_n, 0, cond) - f(zeros, 0, cond))))
-    assert moved > SENSITIVITY_Y_PX, moved
     noise = jax.random.normal(jax.random.PRNGKey(0), gt_n.shape)
     no_cprime = cond.at[..., :-1].set(0.0)
     dep = float(jnp.mean(jnp.abs(f(noise, 800, cond) - f(noise, 800, no_cprime))))
+    print(f"output moved by y: {moved:.4f} px, by C': {dep:.4f} px")
+    assert moved > SENSITIVITY_Y_PX, moved
     assert dep > DEPENDENCE_C_PX, dep
 
 
 # The failure this guards against moved the output by 4.5e-5 px between y = 0 and y = the
-# target. Measured after the fixture: 0.022 px with the guided-upsampling cue in the
-# condition (2026-12-17), above 0.05 before it (the U-Net then leant on y a little more).
+# target. Measured after the fixture (64 x 64 pair): 0.040 px by y, 0.70 px by C'; on the
+# 64 x 128 pair used before, 0.022 px by y.
 SENSITIVITY_Y_PX = 0.01
 DEPENDENCE_C_PX = 0.01
 

@@ -353,7 +353,10 @@ def _init_inputs(cfg: ModelConfig, height: int, width: int, batch: int):
 def init_model_variables(cfg: ModelConfig, key: jax.Array, height: int, width: int,
                          batch: int = 1) -> dict:
     """Initialises every variable (stereo part, SAP, attention, U-Net) at the given size."""
-    model = StereoDiffuer(cfg)
+    # Remat changes what the backward pass keeps, not the variables: initialised without it,
+    # the values are the same, and the initialiser is one program (one compile, one cache
+    # entry) whether a run uses remat or not.
+    model = StereoDiffuer(dataclasses.replace(cfg, remat=False))
     left, right = _init_inputs(cfg, height, width, batch)
     # lazy_init traces the forward pass on shapes only and keeps just the initialisers: the
     # same values as `init` (same random streams), a quarter of its compile (smoke config:
