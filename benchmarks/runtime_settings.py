@@ -1,7 +1,7 @@
 """Same-run speed of a training step with and without the tools' CPU settings.
 
     python benchmarks/runtime_settings.py --rounds 3 --steps 8 \
-        [--old_tree /tmp/old] --out benchmarks/results/runtime_settings
+        [--old_tree /tmp/old] [--compilation_cache DIR] --out benchmarks/results/runtime_settings
 
 Importing stereodiff_jax applies nothing; the command-line tools call
 `stereodiff_jax.runtime.configure_cpu()` first (the XLA:CPU flag and the malloc settings).
@@ -11,7 +11,8 @@ trained) in fresh processes, alternating, so every variant sees the same host:
   bare         this tree, nothing called (a library user who does not call it)
   old          --old_tree, a checkout of a commit whose import applied the settings
                (4385027 or earlier): the tools' speed before import stopped applying them
-Prints the median step time of each and the ratios to "configured"; writes OUT.json.
+The order of the variants rotates from round to round. Prints the median step time of each,
+its page faults and the ratios to "configured"; writes OUT.json.
 """
 
 from __future__ import annotations
@@ -52,21 +53,28 @@ key = jax.random.PRNGKey(1)
 for _ in range(2):  # compile, then one call that settles the heap
     state, m = step(state, batch, key)
     jax.block_until_ready(m)
+import resource
 times = []
+r0 = resource.getrusage(resource.RUSAGE_SELF)
 for i in range(steps):
     t = time.perf_counter()
     state, m = step(state, batch, jax.random.fold_in(key, i))
     jax.block_until_ready(m)
     times.append(time.perf_counter() - t)
+r1 = resource.getrusage(resource.RUSAGE_SELF)
 print(json.dumps({"median_s": sorted(times)[len(times) // 2], "xla_flags":
-                  os.environ.get("XLA_FLAGS", "")}))
+                  os.environ.get("XLA_FLAGS", ""),
+                  "minor_faults_per_step": (r1.ru_minflt - r0.ru_minflt) / steps,
+                  "system_s_per_step": (r1.ru_stime - r0.ru_stime) / steps}))
 """
 
 
-def _run(tree: str, configure: bool, steps: int) -> dict:
+def _run(tree: str, configure: bool, steps: int, cache: str) -> dict:
     env = {k: v for k, v in os.environ.items()
            if k not in ("XLA_FLAGS", "STEREODIFF_XLA_DEFAULTS", "STEREODIFF_MALLOC_DEFAULTS")}
     env["PYTHONPATH"] = tree
+    if cache:  # every variant runs the same program: compiled once, then loaded
+        env["JAX_COMPILATION_CACHE_DIR"] = cache
     out = subprocess.run([sys.executable, "-c", _WORKER, "1" if configure else "0", str(steps)],
                          cwd=tree, env=env, capture_output=True, text=True, timeout=1800)
     if out.returncode != 0:
@@ -81,22 +89,35 @@ def main(argv=None) -> dict:
     ap.add_argument("--steps", type=int, default=8, help="timed steps per process")
     ap.add_argument("--old_tree", default="", help="a checkout whose import applied the settings")
     ap.add_argument("--out", default="")
+    ap.add_argument("--compilation_cache", default="",
+                    help="a persistent compilation cache for the workers: the training step "
+                         "compiles in the first process only (the StableHLO is the same in "
+                         "every variant), so more rounds fit in the same time")
     args = ap.parse_args(argv)
     variants = {"configured": (_REPO, True), "bare": (_REPO, False)}
     if args.old_tree:
         variants["old"] = (os.path.abspath(args.old_tree), False)
     times = {k: [] for k in variants}
+    faults = {k: [] for k in variants}
     flags = {}
+    names = list(variants)
     for r in range(args.rounds):
-        for name, (tree, configure) in variants.items():
-            res = _run(tree, configure, args.steps)
+        # the order rotates, so each variant takes each place in a round equally often
+        for name in names[r % len(names):] + names[: r % len(names)]:
+            tree, configure = variants[name]
+            res = _run(tree, configure, args.steps, args.compilation_cache)
             times[name].append(res["median_s"])
+            faults[name].append(res["minor_faults_per_step"])
             flags[name] = res["xla_flags"]
-            print(f"round {r + 1} {name:10s} {res['median_s']:.3f} s/step", flush=True)
+            print(f"round {r + 1} {name:10s} {res['median_s']:.3f} s/step, "
+                  f"{res['minor_faults_per_step']:.0f} minor page faults and "
+                  f"{res['system_s_per_step']:.3f} s system time per step", flush=True)
     med = {k: statistics.median(v) for k, v in times.items()}
-    result = {"median_step_s": med, "per_round": times, "xla_flags": flags,
+    result = {"median_step_s": med, "per_round": times, "minor_faults_per_step": faults,
+              "xla_flags": flags,
               "ratio_to_configured": {k: med[k] / med["configured"] for k in med},
-              "rounds": args.rounds, "steps": args.steps, "old_tree": args.old_tree}
+              "rounds": args.rounds, "steps": args.steps, "old_tree": args.old_tree,
+              "compilation_cache": bool(args.compilation_cache)}
     for k in med:
         print(f"{k:10s} median {med[k]:.3f} s/step, {med[k] / med['configured']:.3f}x configured"
               f" (XLA_FLAGS={flags[k]!r})")
