@@ -27,7 +27,7 @@ import sys
 _REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 _WORKER = r"""
-import json, os, sys, time
+import json, os, resource, sys, time
 configure = sys.argv[1] == "1"
 steps = int(sys.argv[2])
 if configure:
@@ -53,7 +53,6 @@ key = jax.random.PRNGKey(1)
 for _ in range(2):  # compile, then one call that settles the heap
     state, m = step(state, batch, key)
     jax.block_until_ready(m)
-import resource
 times = []
 r0 = resource.getrusage(resource.RUSAGE_SELF)
 for i in range(steps):
