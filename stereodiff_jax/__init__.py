@@ -3,6 +3,8 @@
 The package by stage (imports point down this list only):
   runtime/      CPU settings (XLA flags, malloc) and the oneDNN convolution extension
   data/         file formats, datasets, scene generators, input pipelines (NumPy only)
+  depth/        calibration files, depth in metres, point clouds (PLY), the rectification
+                check (NumPy + OpenCV only)
   diffusion/    noise schedule, reverse sampler, the training input's degradations
   models/       the Flax Linen network: features, cost volumes, aggregation, SAP,
                 cross-attention, condition, U-Net

@@ -7,8 +7,8 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PACKAGE = os.path.join(REPO, "stereodiff_jax")
 # The stages, bottom first (stereodiff_jax/__init__.py lists them): a module may import its
 # own stage and the ones below it, never one above.
-STAGES = ("runtime", "data", "diffusion", "models", "config", "inference", "evaluation",
-          "train", "export", "cli")
+STAGES = ("runtime", "data", "depth", "diffusion", "models", "config", "inference",
+          "evaluation", "train", "export", "cli")
 
 
 def _modules() -> dict:
