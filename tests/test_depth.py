@@ -417,3 +417,55 @@ def test_rectify_pair_from_the_kitti_raw_calibration():
     assert rc.baseline_m == pytest.approx(KITTI_B, abs=1e-3)
     assert rc.fx > 0 and rc.doffs == 0.0
 
+
+
+def test_own_pair_tool_writes_depth_and_cloud(tmp_path, monkeypatch, capsys):
+    """evaluate.py's own-pair mode with --calib: the plumbing from the options to depth.pfm,
+    cloud.ply and the rectification warning. The network is stood in for by a known disparity
+    (the real one takes > 20 s to compile here; test_evaluate runs it)."""
+    import ml_collections
+
+    from stereodiff_jax import inference
+    from stereodiff_jax.cli import evaluate
+
+    h, w = 120, 160
+    v, u = np.mgrid[0:h, 0:w]
+    disp = (4.0 + 0.05 * u).astype(np.float32)  # 4 .. 11.95 px
+    conf = (v / (h - 1)).astype(np.float32)  # 0 at the top row, 1 at the bottom
+
+    def fake_predict(variables, left, right, **kw):
+        assert left.shape == (h, w, 3)
+        return inference.Prediction(refined=disp, initial=disp, confidence=conf)
+
+    monkeypatch.setattr(inference, "predict", fake_predict)
+    config = ml_collections.ConfigDict({"model": {"max_disp": 64}, "diffusion": {"num_steps": 1}})
+    left = _texture(h, w, 5)
+    io.write_image(tmp_path / "l.png", left)
+    io.write_image(tmp_path / "r.png", _shift_rows(np.roll(left, -3, axis=1), 3))
+    (tmp_path / "calib.txt").write_text("120 121 79.5 59.5 0.25\n")
+    out = tmp_path / "out"
+
+    def run(*extra):
+        args = evaluate._parse(["--left", str(tmp_path / "l.png"), "--right",
+                                str(tmp_path / "r.png"), "--out", str(out), *extra])
+        return evaluate.own_pair(args, None, config)
+
+    run("--calib", str(tmp_path / "calib.txt"), "--max_depth", "6", "--min_confidence", "0.5")
+    captured = capsys.readouterr()
+    assert ("warning: the pair looks unrectified: the right view is offset vertically by +3.0 px"
+            in captured.err)
+    z = io.read_pfm(out / "depth.pfm")
+    np.testing.assert_allclose(z, 120 * 0.25 / disp.astype(np.float64), rtol=2 ** -24)
+    _, cloud = _read_ply(out / "cloud.ply")
+    keep = (z <= 6) & (conf >= 0.5)
+    assert cloud.size == keep.sum() > 0 and "cloud.ply (%d points)" % keep.sum() in captured.out
+    np.testing.assert_allclose(cloud["z"], z[keep])
+    np.testing.assert_allclose(cloud["x"], ((u - 79.5) * z / 120)[keep], rtol=1e-6)
+    np.testing.assert_array_equal(cloud["red"], left[..., 0][keep])
+    # the same calibration as options
+    run("--fx", "120", "--fy", "121", "--cx", "79.5", "--cy", "59.5", "--baseline", "0.25")
+    assert _read_ply(out / "cloud.ply")[1].size == h * w
+    with pytest.raises(SystemExit, match="--min_depth: needs a calibration"):
+        run("--min_depth", "1")
+    with pytest.raises(depth.CalibrationError, match="rectifying needs both cameras"):
+        run("--calib", str(tmp_path / "calib.txt"), "--rectify")

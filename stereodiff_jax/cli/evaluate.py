@@ -17,7 +17,16 @@ Refinement diagnostics (does the U-Net use y, j and C'? where does refinement he
 Own-pair mode (any image size):
     python evaluate.py --checkpoint CKPT --left L.png --right R.png --out DIR
 writes DIR/disparity.pfm (refined), DIR/initial.pfm, DIR/disparity.png (16-bit KITTI
-format) and DIR/disparity_color.png.
+format) and DIR/disparity_color.png. Every own pair gets a rectification check (the vertical
+offset between the views, from SIFT matches): a pair that looks unrectified is said so on
+stderr. With a calibration it also writes DIR/depth.pfm (metres, inf = no depth) and
+DIR/cloud.ply (binary PLY, x y z red green blue, the left camera's frame in metres):
+    python evaluate.py --checkpoint CKPT --left L.png --right R.png --calib calib.txt --out DIR
+    python evaluate.py ... --fx 1400 --baseline 0.12 --max_depth 20 --out DIR
+--calib reads Middlebury / ETH3D calib.txt (baseline in mm), KITTI calib_cam_to_cam.txt or a
+per-frame calib/*.txt (P2 / P3), or the numbers `fx fy cx cy baseline [doffs]` (baseline in
+metres); --rectify rectifies an unrectified pair first from both cameras' calibration
+(KITTI's K_xx, D_xx, R_xx, T_xx entries).
 
 KITTI submission: --dataset kitti2015 --split test --kitti_submission DIR writes
 DIR/disp_0/NNNNNN_10.png at the original image sizes.
@@ -80,6 +89,35 @@ def _parse(argv):
                          "default: it ranks the real set's errors best, AUSE EPE 0.51 px "
                          "against 0.99 for the seed spread, real weights of step 2630), the seed "
                          "spread (px, needs K >= 2) or abs(refined - initial) (px)")
+    geo = ap.add_argument_group(
+        "depth and point cloud (own pair)",
+        "a calibration adds depth.pfm (metres) and cloud.ply: depth = fx * baseline / "
+        "(disparity + doffs)")
+    geo.add_argument("--calib", metavar="FILE",
+                     help="calibration file: Middlebury / ETH3D calib.txt (baseline in mm), "
+                          "KITTI calib_cam_to_cam.txt or per-frame calib/*.txt (P2 / P3), or "
+                          "the numbers fx fy cx cy baseline [doffs] (baseline in metres)")
+    geo.add_argument("--fx", type=float, help="focal length in px (with --baseline, instead "
+                                              "of --calib; each of these overrides the file)")
+    geo.add_argument("--fy", type=float, help="vertical focal length in px (default: fx)")
+    geo.add_argument("--cx", type=float, help="principal point x in px (default: image centre)")
+    geo.add_argument("--cy", type=float, help="principal point y in px (default: image centre)")
+    geo.add_argument("--baseline", type=float, help="distance between the camera centres, in "
+                                                    "METRES")
+    geo.add_argument("--doffs", type=float, help="cx of the right camera minus cx of the left, "
+                                                 "in px (default 0)")
+    geo.add_argument("--rectify", action="store_true",
+                     help="rectify the pair first from both cameras' calibration in --calib "
+                          "(KITTI's K_, D_, R_, T_, S_ entries); writes left_rectified.png, "
+                          "right_rectified.png, and the outputs are of the rectified pair")
+    geo.add_argument("--min_depth", type=float, help="drop points nearer than this (metres)")
+    geo.add_argument("--max_depth", type=float, help="drop points farther than this (metres)")
+    geo.add_argument("--min_confidence", type=float,
+                     help="drop points whose confidence (0-1, the finest scale's peak "
+                          "probability) is below this")
+    geo.add_argument("--max_uncertainty", type=float,
+                     help="drop points whose uncertainty.pfm value is above this (needs "
+                          "--uncertainty)")
     ap.add_argument("--out", default="runs/eval")
     return ap.parse_args(argv)
 
@@ -144,15 +182,44 @@ def make_source(args, config):
 def own_pair(args, variables, config):
     import numpy as np
 
-    from stereodiff_jax import inference
+    from stereodiff_jax import depth, inference
     from stereodiff_jax.evaluation import viz
     from stereodiff_jax.data import io
 
     left, right = io.read_stereo_pair(args.left, args.right)
+    calib = depth.calibration_from_options(
+        args.calib, fx=args.fx, fy=args.fy, cx=args.cx, cy=args.cy, baseline=args.baseline,
+        doffs=args.doffs, image_size=(left.shape[1], left.shape[0]))
+    bounds = {k: getattr(args, k) for k in ("min_depth", "max_depth", "min_confidence",
+                                            "max_uncertainty") if getattr(args, k) is not None}
+    if calib is None and (bounds or args.rectify):
+        given = ", ".join(f"--{k}" for k in list(bounds) + ["rectify"] * args.rectify)
+        raise SystemExit(f"{given}: needs a calibration (--calib FILE, or --fx and --baseline)")
+    numbers = [k for k in ("fx", "fy", "cx", "cy", "baseline", "doffs")
+               if getattr(args, k) is not None]
+    if args.rectify and numbers:
+        raise SystemExit(f"--rectify computes the rectified pair's calibration from --calib's "
+                         f"cameras; drop --{', --'.join(numbers)}")
+    if args.max_uncertainty is not None and not args.uncertainty:
+        raise SystemExit("--max_uncertainty needs --uncertainty K (it thresholds uncertainty.pfm)")
+    os.makedirs(args.out, exist_ok=True)
+    if args.rectify:
+        left, right, calib = depth.rectify_pair(left, right, calib)
+        io.write_image(os.path.join(args.out, "left_rectified.png"), left)
+        io.write_image(os.path.join(args.out, "right_rectified.png"), right)
+        print(f"rectified the pair: wrote {args.out}/left_rectified.png, right_rectified.png "
+              f"(fx {calib.fx:.1f} px, baseline {calib.baseline_m:.4f} m)")
+    elif calib is not None:
+        calib, size_note = depth.match_image_size(calib, left.shape[1], left.shape[0])
+        if size_note:
+            print(size_note, file=sys.stderr)
+    check = depth.vertical_offset(left, right)
+    print(check.message(), file=sys.stderr if check.looks_unrectified or not check.decided
+          else sys.stdout)
     pred = inference.predict(variables, left, right, config=config,
                              num_steps=args.steps or int(config.diffusion.num_steps),
                              num_samples=args.uncertainty or 1)
-    os.makedirs(args.out, exist_ok=True)
+    sd = None
     if args.uncertainty:
         from stereodiff_jax.evaluation.scoring import uncertainty_maps
 
@@ -176,6 +243,13 @@ def own_pair(args, variables, config):
                    viz.disparity_to_color(pred.refined, float(config.model.max_disp)))
     print(f"wrote {args.out}/disparity.pfm, initial.pfm, disparity.png, disparity_color.png "
           f"({left.shape[1]} x {left.shape[0]})")
+    if calib is not None:
+        got = depth.write_depth_outputs(args.out, pred.refined, calib, left,
+                                        confidence=pred.confidence, uncertainty=sd, **bounds)
+        print(f"wrote {args.out}/depth.pfm (metres; {got['finite_depth']} of {got['pixels']} "
+              f"pixels with a depth, median {got['depth_median_m']:.2f} m), cloud.ply "
+              f"({got['points']} points) from fx {calib.fx:.2f} px, baseline "
+              f"{calib.baseline_m:.4f} m, doffs {calib.doffs:.2f} px ({calib.source})")
 
 
 def kitti_submission(args, variables, config, source):
