@@ -8,7 +8,7 @@ import pytest
 
 from stereodiff_jax import depth
 from stereodiff_jax.data import io
-from stereodiff_jax.depth import calibration, rectification
+from stereodiff_jax.depth import rectification
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 REAL = os.path.join(os.path.dirname(REPO), "shared", "data", "real")
