@@ -61,6 +61,28 @@ def _photo_path(package: str, name: str) -> str:
     return os.path.join(matplotlib.get_data_path(), "sample_data", name)
 
 
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def _without_icc_profile(data: bytes) -> bytes:
+    """A PNG file's bytes without its iCCP chunk (anything else: unchanged).
+
+    One bundled photograph (scikit-image's page.png) carries a colour profile whose rendering
+    intent libpng rejects with a "libpng warning: iCCP" line on every load; the profile does
+    not change the decoded pixels, so it is dropped before decoding. Chunks are
+    (length, type, data, CRC); the others are copied byte for byte."""
+    if not data.startswith(_PNG_SIGNATURE):
+        return data
+    out, pos = [data[:8]], 8
+    while pos + 12 <= len(data):
+        n = int.from_bytes(data[pos:pos + 4], "big")
+        end = pos + 12 + n
+        if data[pos + 4:pos + 8] != b"iCCP":
+            out.append(data[pos:end])
+        pos = end
+    return b"".join(out)
+
+
 @functools.lru_cache(maxsize=1)
 def photo_bank() -> tuple:
     """The bundled photographs as float32 RGB [h, w, 3] in [0, 255] (grey ones expanded),
@@ -68,7 +90,13 @@ def photo_bank() -> tuple:
     out = []
     for package, name in PHOTOS:
         path = _photo_path(package, name)
-        img = cv2.imread(path, cv2.IMREAD_COLOR)
+        try:
+            with open(path, "rb") as f:
+                data = f.read()
+        except OSError:
+            data = b""
+        img = cv2.imdecode(np.frombuffer(_without_icc_profile(data), np.uint8),
+                           cv2.IMREAD_COLOR) if data else None
         if img is None:
             raise FileNotFoundError(f"bundled photograph {path} ({package}) is missing or "
                                     "unreadable: reinstall the package")
@@ -80,17 +108,30 @@ def photo_bank() -> tuple:
     return tuple(out)
 
 
+@functools.lru_cache(maxsize=None)
+def _is_grey(index: int) -> bool:
+    """Whether photograph `index` of the bank is grey (its colours within 2 grey levels of
+    their mean on average)."""
+    src = photo_bank()[index]
+    return float(np.abs(src - src.mean(-1, keepdims=True)).mean()) < 2.0
+
+
 def photo_texture(rng: np.random.Generator, h: int, w: int, *,
-                  low_contrast: float = 0.0) -> np.ndarray:
+                  low_contrast: float = 0.0, window=None) -> np.ndarray:
     """A random view of a random photograph: float32 [h, w, 3] in [0, 255].
 
     Scale 2^U(-1, 0.7) source pixels per texture pixel, rotation U(-45, 45) degrees half of the time,
     random flips, a random crop position (reflected at the photograph's borders), then
     colour: channel permutation, per-channel gains U(0.6, 1.4), saturation U(0.3, 1.3),
     a tint for grey photographs, and with probability `low_contrast` contrast x
-    U_log(0.05, 0.3) (weak texture)."""
+    U_log(0.05, 0.3) (weak texture).
+
+    window: (y0, y1, x0, x1), only that part of the [h, w] texture ([y1 - y0, x1 - x0, 3]);
+    the same random draws, so the window shows the pixels the whole texture has there (the
+    grey test and the weak-texture mean are taken over the window)."""
     bank = photo_bank()
-    src = bank[int(rng.integers(len(bank)))]
+    pick = int(rng.integers(len(bank)))
+    src = bank[pick]
     sh, sw = src.shape[:2]
     scale = float(2.0 ** rng.uniform(-1.0, 0.7))  # source px per output px
     angle = float(np.radians(rng.uniform(-45, 45))) if rng.uniform() < 0.5 else 0.0
@@ -100,12 +141,15 @@ def photo_texture(rng: np.random.Generator, h: int, w: int, *,
     ca, sa = np.cos(angle) * scale, np.sin(angle) * scale
     A = np.array([[ca * flip, -sa], [sa * flip, ca]])
     t = np.array([cx, cy]) - A @ np.array([w / 2.0, h / 2.0])
+    y0, y1, x0, x1 = (0, h, 0, w) if window is None else (int(v) for v in window)
+    t = t + A @ np.array([x0, y0], np.float64)  # output (u, v) of the window is (u + x0, v + y0)
     M = np.concatenate([A, t[:, None]], 1)
-    tex = cv2.warpAffine(src, M, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+    tex = cv2.warpAffine(src, M, (x1 - x0, y1 - y0),
+                         flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                          borderMode=cv2.BORDER_REFLECT_101)
     tex = tex[..., rng.permutation(3)]
     grey = tex.mean(-1, keepdims=True)
-    if float(np.abs(tex - grey).mean()) < 2.0:  # a grey photograph: tint it
+    if _is_grey(pick):  # a grey photograph: tint it
         tex = grey * rng.uniform(0.5, 1.2, 3).astype(np.float32)
     else:
         sat = np.float32(rng.uniform(0.3, 1.3))
@@ -134,78 +178,146 @@ class Layer:
     cy: float = 0.0
     r: float = 1.0
     texture: Optional[np.ndarray] = None
+    origin: tuple = (0, 0)  # the canvas (row, column) of texture[0, 0]: a texture may cover
+    #                         only a window of the canvas that holds the mask
 
     def disparity(self, x, y):
         dx, dy = np.clip(x, self.x0, self.x1) - self.cx, y - self.cy
         return (self.d0 + self.b * dx + self.c * dy
                 + self.q * (dx * dx + dy * dy) / (self.r * self.r))
 
+    @functools.cached_property
+    def box(self):
+        """The mask's bounding box (y0, y1, x0, x1) on the canvas, ends exclusive; None when
+        the mask is empty. Computed once: a layer's mask is never changed."""
+        rows = np.flatnonzero(self.mask.any(1))
+        if len(rows) == 0:
+            return None
+        cols = np.flatnonzero(self.mask[rows[0]:rows[-1] + 1].any(0))
+        return int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+
+    def left_x(self, xr, y, iterations: int = 24):
+        """The left coordinate x_l with x_l - d(x_l, y) = x_r (float32, like xr).
+
+        g(x) = x - d(clip(x, x0, x1), y) increases strictly (|d d / dx| <= 0.5), so the
+        solution is unique. A layer without curvature (q = 0) is linear in x between x0 and
+        x1 and constant outside: solved in closed form on the piece that holds it. A curved
+        one by the fixed-point iteration x <- x_r + d(x, y), a contraction of factor 0.5 or
+        less, stopped when a sweep moves no pixel by 1e-5 px."""
+        if self.q == 0.0:
+            xr64, y64 = xr.astype(np.float64), y.astype(np.float64)
+            xl = (xr64 + self.d0 - self.b * self.cx + self.c * (y64 - self.cy)) / (1.0 - self.b)
+            if np.isfinite(self.x0):
+                d0 = self.disparity(np.float64(self.x0), y64)
+                xl = np.where(xr64 < self.x0 - d0, xr64 + d0, xl)
+            if np.isfinite(self.x1):
+                d1 = self.disparity(np.float64(self.x1), y64)
+                xl = np.where(xr64 > self.x1 - d1, xr64 + d1, xl)
+            return xl.astype(np.float32)
+        xl = xr + np.float32(self.d0)
+        for _ in range(iterations):
+            nxt = xr + self.disparity(xl, y)
+            done = float(np.abs(nxt - xl).max(initial=0.0)) < 1e-5
+            xl = nxt
+            if done:
+                break
+        return xl.astype(np.float32)
+
+    def texels(self, ys, xs):
+        """The texture at integer canvas pixels (ys, xs), [N, 3]."""
+        return self.texture[ys - self.origin[0], xs - self.origin[1]]
+
 
 def _nearest_layer(layers, H: int, Wc: int):
     """The left view's z-buffer on the canvas: (disparity, index) of the covering layer with
     the largest disparity at each pixel."""
-    ys, xs = np.mgrid[0:H, 0:Wc].astype(np.float32)
     best = np.full((H, Wc), -np.inf, np.float32)
     idx = np.full((H, Wc), -1, np.int32)
     for k, lay in enumerate(layers):
+        box = lay.box
+        if box is None:
+            continue
+        y0, y1, x0, x1 = box
+        ys, xs = np.mgrid[y0:y1, x0:x1].astype(np.float32)
         d = lay.disparity(xs, ys).astype(np.float32)
-        take = lay.mask & (d > best)
-        best[take], idx[take] = d[take], k
+        b, i = best[y0:y1, x0:x1], idx[y0:y1, x0:x1]  # views: written in place
+        take = lay.mask[y0:y1, x0:x1] & (d > b)
+        b[take], i[take] = d[take], k
     return best, idx
 
 
 def render_layers(layers, height: int, width: int, *, iterations: int = 24):
     """The exact two-view rendering of `layers` (see the module docstring).
 
+    Each layer is solved only where it can appear: the left view on its mask's bounding box,
+    the right view on those rows and on the columns x_r = x_l - d that its box's disparities
+    can reach (what the layer covers elsewhere is hidden by construction).
+
     Returns dict(left float32 [H, W, 3], right float32 [H, W, 3], disp float32 [H, W],
     noc bool [H, W]: left pixels visible in the right view, inside its frame).
     """
     H, W = height, width
     Wc = layers[0].mask.shape[1]
-    ys, xs = np.mgrid[0:H, 0:Wc].astype(np.float32)
     best_l, id_l = _nearest_layer(layers, H, Wc)  # the left view
     # right view: per layer, the left coordinate it shows at each right pixel
-    xr, yr = xs[:, :W], ys[:, :W]
     best_r = np.full((H, W), -np.inf, np.float32)
     id_r = np.full((H, W), -1, np.int32)
     xl_r = np.zeros((H, W), np.float32)
-    for k, lay in enumerate(layers):
-        rows = np.nonzero(lay.mask.any(1))[0]
-        if len(rows) == 0:
+    boxes = [lay.box for lay in layers]
+    for k, (lay, box) in enumerate(zip(layers, boxes)):
+        if box is None:
             continue
-        y0, y1 = rows[0], rows[-1] + 1
-        xl = xr[y0:y1] + np.float32(lay.d0)
-        for _ in range(iterations):
-            xl = xr[y0:y1] + lay.disparity(xl, yr[y0:y1])
-        xl = xl.astype(np.float32)
+        y0, y1, bx0, bx1 = box
+        ys, xs = np.mgrid[y0:y1, bx0:bx1].astype(np.float32)
+        d_box = lay.disparity(xs, ys)  # d(x_l) for any x_l in the box, clipped or not
+        c0 = max(0, int(np.floor(bx0 - 0.5 - float(d_box.max()))) - 2)
+        c1 = min(W, int(np.ceil(bx1 - 0.5 - float(d_box.min()))) + 2)
+        if c0 >= c1:
+            continue
+        yr, xr = np.mgrid[y0:y1, c0:c1].astype(np.float32)
+        xl = lay.left_x(xr, yr, iterations)
         xi = np.round(xl).astype(np.int64)
         inside = (xi >= 0) & (xi < Wc)
         hit = np.zeros_like(inside)
         rr = np.broadcast_to(np.arange(y0, y1)[:, None], xi.shape)
         hit[inside] = lay.mask[rr[inside], xi[inside]]
-        d = (xl - xr[y0:y1])
-        cur = best_r[y0:y1]
+        d = xl - xr
+        cur = best_r[y0:y1, c0:c1]
         take = hit & (d > cur)
         cur[take] = d[take]
-        id_r[y0:y1][take] = k
-        xl_r[y0:y1][take] = xl[take]
+        id_r[y0:y1, c0:c1][take] = k
+        xl_r[y0:y1, c0:c1][take] = xl[take]
     left = np.zeros((H, W, 3), np.float32)
     right = np.zeros((H, W, 3), np.float32)
-    for k, lay in enumerate(layers):
-        ml = id_l[:, :W] == k
-        left[ml] = lay.texture[:, :W][ml]
-        mr = id_r == k
+    for k, (lay, box) in enumerate(zip(layers, boxes)):
+        if box is None:
+            continue
+        y0, y1, x0, x1 = box
+        x1 = min(x1, W)
+        if x0 < x1:
+            ml = id_l[y0:y1, x0:x1] == k
+            if ml.any():
+                ys, xs = np.nonzero(ml)
+                left[y0:y1, x0:x1][ml] = lay.texels(ys + y0, xs + x0)
+        mr = id_r[y0:y1] == k
         if mr.any():
-            samp = cv2.remap(lay.texture, xl_r, yr, cv2.INTER_LINEAR,
-                             borderMode=cv2.BORDER_REFLECT_101)
-            right[mr] = samp[mr]
+            cols = np.flatnonzero(mr.any(0))
+            c0, c1 = int(cols[0]), int(cols[-1]) + 1
+            m = mr[:, c0:c1]
+            oy, ox = lay.origin
+            yr = np.broadcast_to(np.arange(y0, y1, dtype=np.float32)[:, None] - oy,
+                                 m.shape).copy()
+            samp = cv2.remap(lay.texture, xl_r[y0:y1, c0:c1] - np.float32(ox), yr,
+                             cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT_101)
+            right[y0:y1, c0:c1][m] = samp[m]
     disp = best_l[:, :W]
     # visibility: the right pixel x - d shows the same layer at the same left point
-    xt = np.round(xs[:, :W] - disp).astype(np.int64)
+    xs = np.broadcast_to(np.arange(W, dtype=np.float32)[None], (H, W))
+    xt = np.round(xs - disp).astype(np.int64)
     ok = (xt >= 0) & (xt < W)
     xt = np.clip(xt, 0, W - 1)
     rows = np.arange(H)[:, None]
-    noc = ok & (id_r[rows, xt] == id_l[:, :W]) & (np.abs(xl_r[rows, xt] - xs[:, :W]) < 1.0)
+    noc = ok & (id_r[rows, xt] == id_l[:, :W]) & (np.abs(xl_r[rows, xt] - xs) < 1.0)
     return {"left": left, "right": right, "disp": disp.astype(np.float32), "noc": noc,
             "layer_left": id_l[:, :W]}
 
@@ -321,9 +433,15 @@ def scene_layers(rng: np.random.Generator, H: int, W: int, max_disp: float,
         d0 = float(rng.uniform(lo, top))
         layers.append(Layer(mask=mask, d0=d0, **_surface(rng, mask, d0, max(lo * 0.9, 0.5),
                                                           top, settings.curved)))
+    # Each texture covers its mask's box and 2 px around it (what bilinear look-ups reach).
+    windows = []
+    for lay in layers:
+        y0, y1, x0, x1 = lay.box
+        windows.append((max(y0 - 2, 0), min(y1 + 2, H), max(x0 - 2, 0), min(x1 + 2, Wc)))
+        lay.origin = windows[-1][0], windows[-1][2]
     if settings.family == "objects":
-        for k, lay in enumerate(layers):
-            lay.texture = photo_texture(rng, H, Wc,
+        for k, (lay, win) in enumerate(zip(layers, windows)):
+            lay.texture = photo_texture(rng, H, Wc, window=win,
                                         low_contrast=settings.low_contrast if k else 0.0)
     else:
         photo = photo_texture(rng, H, Wc)
@@ -331,8 +449,9 @@ def scene_layers(rng: np.random.Generator, H: int, W: int, max_disp: float,
         # where it is hidden in the left view it wears another one (what disocclusions show)
         _, top_id = _nearest_layer(layers, H, Wc)
         fill = photo_texture(rng, H, Wc)
-        for k, lay in enumerate(layers):
-            lay.texture = np.where((top_id == k)[..., None], photo, fill)
+        for k, (lay, (y0, y1, x0, x1)) in enumerate(zip(layers, windows)):
+            lay.texture = np.where((top_id[y0:y1, x0:x1] == k)[..., None],
+                                   photo[y0:y1, x0:x1], fill[y0:y1, x0:x1])
     return layers
 
 
