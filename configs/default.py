@@ -154,4 +154,9 @@ def get_config() -> ml_collections.ConfigDict:
     da.aug_noise_blur = 0.0
     da.aug_eraser = 0.0
     da.worker_count = 0  # grain worker processes (0 = in the training process)
+    # Threads that read (render) records ahead of the step inside the training process, and
+    # how many records they may hold ready. grain's own defaults (16 threads, 500 records)
+    # rendered on 16 threads beside XLA's on a 2-core machine (docs/performance.md).
+    da.read_threads = 1
+    da.read_buffer = 8
     return c

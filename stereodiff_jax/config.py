@@ -308,6 +308,8 @@ class LoopSettings:
     init_from: str = ""
     init_fresh: tuple = ()
     worker_count: int = 0
+    read_threads: int = 1
+    read_buffer: int = 8
     photometric: float = 0.0
     augment: Optional[Augment] = None
     val_size: int = 0
@@ -339,7 +341,9 @@ class LoopSettings:
                    seed=int(config.seed),
                    init_from=str(t.get("init_from", "") or ""),
                    init_fresh=tuple(str(k) for k in t.get("init_fresh", ())),
-                   worker_count=int(d.worker_count), photometric=photometric,
+                   worker_count=int(d.worker_count),
+                   read_threads=int(d.get("read_threads", 1)),
+                   read_buffer=int(d.get("read_buffer", 8)), photometric=photometric,
                    augment=aug if aug.spatial or aug.views else None,
                    val_size=int(d.val_size))
 

@@ -208,7 +208,8 @@ def test_protocol_scale_range_and_rescaled_prediction(monkeypatch):
 
 def test_real_summary_means_over_pairs_and_sgbm_wins():
     def rec(pid, ds, ours, sg):
-        m = lambda e: {"all": {"epe": e, "bad_2px": e / 10, "bad_3px": e / 20}}  # noqa: E731
+        m = lambda e: {"all": {"epe": e, "bad_2px": e / 10, "bad_3px": e / 20,  # noqa: E731
+                               "d1": e / 40}}
         return {"id": pid, "dataset": ds, "scale": 1.0, "refined": m(ours), "sgbm": m(sg)}
 
     report = {"methods": {"refined": {}, "sgbm": {}},
@@ -220,6 +221,12 @@ def test_real_summary_means_over_pairs_and_sgbm_wins():
     assert s["MB"]["refined"]["all"]["epe"] == pytest.approx(2.0)
     assert s["all"]["beats_sgbm"]["refined"] == 2 and s["MB"]["beats_sgbm"]["refined"] == 1
     assert "noc" not in s["all"]["refined"]
+    # D1 per dataset and per pair: KITTI (4.0 / 40 = 10 %) and MB's mean ((1 + 3) / 2 / 40 = 5 %)
+    assert s["MB"]["refined"]["all"]["d1"] == pytest.approx(0.05)
+    report.update(num_pairs=3, num_steps=4)
+    text = evaluation.format_real("real", report)
+    assert "| D1 (%) |" in text and "| KITTI | 1 | refined | 4.000 | 40.00 | 20.00 | 10.00 |" in text
+    assert "| c | 1.000 | 4.000 | 5.000 | 20.00 | 25.00 | 10.00 | 12.50 |" in text
 
 
 def test_the_real_set_is_found_beside_the_repository(monkeypatch):

@@ -266,6 +266,8 @@ def make_train_loader(
     crop: Sequence[int],
     seed: int,
     worker_count: int = 0,
+    read_threads: int = 1,
+    read_buffer: int = 8,
     num_epochs: Optional[int] = None,
     shard_by_process: bool = True,
     shard: Optional[grain.sharding.ShardOptions] = None,
@@ -277,11 +279,17 @@ def make_train_loader(
     photometric: strength of `photometric_jitter` after the crop (0: none).
     augment: `Augment` switches: the spatial part before the crop, the per-view part after.
 
+    read_threads, read_buffer: threads that read records (for generated sources: render
+    scenes) ahead of the consumer, and the records they may hold ready (grain's
+    `ReadOptions`; 0 threads: read when asked). The batches do not depend on them.
     shard: this loader's part of the global stream; by default this JAX process's
     (`ShardByJaxProcess`), or none with `shard_by_process=False`.
     """
     if len(source) < 1:
         raise ValueError("the training source is empty")
+    if int(read_threads) < 0 or int(read_buffer) < 1:
+        raise ValueError(f"data.read_threads = {read_threads} must be >= 0 and "
+                         f"data.read_buffer = {read_buffer} >= 1")
     if shard is None:
         shard = (grain.sharding.ShardByJaxProcess(drop_remainder=True) if shard_by_process
                  else grain.sharding.NoSharding())
@@ -296,4 +304,6 @@ def make_train_loader(
         + ([ViewAugment(augment)] if augment is not None and augment.views else [])
         + [grain.transforms.Batch(int(batch_size), drop_remainder=True)],
         worker_count=int(worker_count),
+        read_options=grain.ReadOptions(num_threads=int(read_threads),
+                                       prefetch_buffer_size=int(read_buffer)),
     )

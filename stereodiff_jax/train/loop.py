@@ -297,7 +297,8 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, progress: bool = T
 
     it = iter(pipeline.make_train_loader(
         source, batch_size=local_batch, crop=loop.crop_size, seed=loop.seed,
-        worker_count=loop.worker_count, photometric=loop.photometric, augment=loop.augment))
+        worker_count=loop.worker_count, read_threads=loop.read_threads,
+        read_buffer=loop.read_buffer, photometric=loop.photometric, augment=loop.augment))
     if data_state is not None:
         try:
             it.set_state(data_state)
