@@ -21,7 +21,7 @@ REAL_ROOT = os.environ.get("STEREODIFF_REAL_ROOT") or os.path.join(
     os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))), "..", "shared", "data", "real")
 RESCALED = ("real",)  # sources scored with the rescaling protocol, as means over pairs
 
-METRICS = ("epe", "bad_3px")
+METRICS = ("epe", "bad_3px", "d1")
 REGIONS = ("all", "edge", "non_edge")
 
 

@@ -255,7 +255,7 @@ def predict_rescaled(variables, left: np.ndarray, right: np.ndarray, scale: floa
                                 guided=up(pred.guided, True))
 
 
-PAIR_METRICS = ("epe", "bad_2px", "bad_3px")
+PAIR_METRICS = ("epe", "bad_2px", "bad_3px", "d1")  # d1: KITTI's rule, > 3 px and > 5 %
 
 
 def _pair_record(sample: dict, scale: float, maps: dict, gt: np.ndarray, masks: dict) -> dict:
@@ -290,9 +290,9 @@ def real_summary(report: dict) -> dict:
             summ[meth] = {}
             for region in ("all", "noc"):
                 vals = [r[meth][region] for r in rs if region in r.get(meth, {})]
-                if vals:
+                if vals:  # (reports written before d1 was recorded lack it)
                     summ[meth][region] = {k: float(np.mean([v[k] for v in vals]))
-                                          for k in PAIR_METRICS}
+                                          for k in PAIR_METRICS if all(k in v for v in vals)}
                     summ[meth][region]["num_pairs"] = len(vals)
         if "sgbm" in methods:
             summ["beats_sgbm"] = {
@@ -303,28 +303,32 @@ def real_summary(report: dict) -> dict:
 
 
 def format_real(name: str, report: dict) -> str:
-    """The real set's tables: per pair (EPE / bad-3 per method) and the means over pairs per
-    dataset, with the number of pairs each method beats SGBM on."""
+    """The real set's tables: per pair (EPE / bad-3 / D1 per method) and the means over pairs
+    per dataset, with the number of pairs each method beats SGBM on. D1 is KITTI's outlier
+    rate (> 3 px and > 5 % of the true disparity), on every dataset alike."""
     methods = list(report["methods"])
     lines = [f"### {name}: {report['num_pairs']} pairs, {report['num_steps']} steps, means "
              "over pairs (all pixels with ground truth; noc where a mask exists)", "",
-             "| dataset | pairs | method | EPE | bad-2 (%) | bad-3 (%) | noc EPE | noc bad-3 (%) "
-             "| beats SGBM |", "|" + "---|" * 9]
+             "| dataset | pairs | method | EPE | bad-2 (%) | bad-3 (%) | D1 (%) | noc EPE "
+             "| noc bad-3 (%) | noc D1 (%) | beats SGBM |", "|" + "---|" * 11]
     for g, summ in real_summary(report).items():
         for meth in methods:
             a, nc = summ[meth].get("all", {}), summ[meth].get("noc", {})
             wins = summ.get("beats_sgbm", {}).get(meth)
             lines.append(f"| {g} | {summ['num_pairs']} | {meth} | {_num(a.get('epe'))} "
                          f"| {_pct(a.get('bad_2px'))} | {_pct(a.get('bad_3px'))} "
-                         f"| {_num(nc.get('epe'))} | {_pct(nc.get('bad_3px'))} "
+                         f"| {_pct(a.get('d1'))} | {_num(nc.get('epe'))} "
+                         f"| {_pct(nc.get('bad_3px'))} | {_pct(nc.get('d1'))} "
                          f"| {'-' if wins is None else wins} |")
     lines += ["", "| pair | scale | " + " | ".join(f"{m} EPE" for m in methods) + " | "
-              + " | ".join(f"{m} bad-3 (%)" for m in methods) + " |",
-              "|" + "---|" * (2 + 2 * len(methods))]
+              + " | ".join(f"{m} bad-3 (%)" for m in methods) + " | "
+              + " | ".join(f"{m} D1 (%)" for m in methods) + " |",
+              "|" + "---|" * (2 + 3 * len(methods))]
     for r in report.get("per_pair", []):
         lines.append(f"| {r['id']} | {r['scale']:.3f} | "
                      + " | ".join(_num(r[m]["all"]["epe"]) for m in methods) + " | "
-                     + " | ".join(_pct(r[m]["all"]["bad_3px"]) for m in methods) + " |")
+                     + " | ".join(_pct(r[m]["all"]["bad_3px"]) for m in methods) + " | "
+                     + " | ".join(_pct(r[m]["all"].get("d1")) for m in methods) + " |")
     return "\n".join(lines) + "\n"
 
 
