@@ -66,31 +66,42 @@ def main(argv=None) -> dict:
                                object_range=tuple(config.data.synthetic_object_range))
     figs = os.path.join(args.out, "figures")
     t1 = time.perf_counter()
+    section_s = {}  # evaluation seconds by report section (compiles included)
+
+    def timed(name, fn):
+        t = time.perf_counter()
+        out = fn()
+        section_s[name] = time.perf_counter() - t
+        return out
+
     reports = {
-        "synthetic_heldout": evaluation.evaluate_source(
+        "synthetic_heldout": timed("synthetic_heldout", lambda: evaluation.evaluate_source(
             variables, config, held_out, name="synthetic", num_steps=args.steps, out_dir=figs,
-            num_figures=2, runtime_steps=(1, 2, 4, 8, 12)),
-        "planes_heldout": evaluation.evaluate_source(
+            num_figures=2, runtime_steps=(1, 2, 4, 8, 12))),
+        "planes_heldout": timed("planes_heldout", lambda: evaluation.evaluate_source(
             variables, config, PlanesStereo(size=4, max_disp=float(config.model.max_disp)),
-            name="planes", num_steps=args.steps, out_dir=figs, num_figures=1),
-        "middlebury_motorcycle": evaluation.evaluate_source(
+            name="planes", num_steps=args.steps, out_dir=figs, num_figures=1)),
+        "middlebury_motorcycle": timed("middlebury_motorcycle", lambda: evaluation.evaluate_source(
             variables, config, BundledMiddlebury(), name="middlebury_motorcycle",
-            num_steps=args.steps, out_dir=figs, num_figures=1),
+            num_steps=args.steps, out_dir=figs, num_figures=1)),
     }
     from stereodiff_jax.evaluation.heldout import REAL_ROOT
 
     if os.path.isdir(REAL_ROOT) and not args.no_real:  # the real evaluation set, when present
         from stereodiff_jax.data.datasets import RealPairs
 
-        reports["real"] = evaluation.evaluate_source(
+        reports["real"] = timed("real", lambda: evaluation.evaluate_source(
             variables, config, RealPairs(REAL_ROOT), name="real", num_steps=args.steps,
-            out_dir=figs, num_figures=2, rescale=True)
+            out_dir=figs, num_figures=2, rescale=True))
     steps_cmp = {}  # the sampler matters: 1 vs 4 reverse steps on the same pairs
+    t = time.perf_counter()
     for k in (1, 4):
         r = evaluation.evaluate_source(variables, config, held_out, name="synthetic",
                                        num_steps=k, with_sgbm=False, num_figures=0)
         steps_cmp[str(k)] = evaluation.headline(r)["refined"]["epe"]
-    diag = diagnostics.diagnose(variables, config, held_out, max_pairs=4, num_steps=args.steps)
+    section_s["steps_1_vs_4"] = time.perf_counter() - t
+    diag = timed("diagnostics", lambda: diagnostics.diagnose(
+        variables, config, held_out, max_pairs=4, num_steps=args.steps))
     eval_s = time.perf_counter() - t1
     full = {name: dict(evaluation.headline(r), details=r) for name, r in reports.items()}
     if "real" in full:
@@ -102,6 +113,7 @@ def main(argv=None) -> dict:
                                                                          "procedural synthetic")
     full["run"] = {"config": os.path.relpath(args.config, _REPO), "train_steps": result.step,
                    "train_seconds_this_call": train_s, "eval_seconds": eval_s,
+                   "eval_seconds_by_section": section_s,
                    "device": str(jax.devices()[0].device_kind),
                    "checkpoints": os.path.join(args.out, "checkpoints")}
     with open(os.path.join(args.out, "report.json"), "w") as f:
@@ -112,7 +124,8 @@ def main(argv=None) -> dict:
           f"pairs ({config.train.batch_size} x {config.train.crop_size[0]} x "
           f"{config.train.crop_size[1]} crops), {config.diffusion.num_steps} reverse steps. "
           f"Training took {train_s:.0f} s in this call, evaluation {eval_s:.0f} s "
-          f"({full['run']['device']}).", ""]
+          f"({full['run']['device']}; by section: "
+          + ", ".join(f"{k} {v:.0f} s" for k, v in section_s.items()) + ").", ""]
     for name, r in reports.items():
         md.append(evaluation.format_real(name, r) if name == "real"
                   else evaluation.format_tables(name, r))
