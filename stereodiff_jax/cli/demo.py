@@ -1,10 +1,11 @@
 """The main job on the embedded default (`make demo`): train, evaluate, report.
 
 1. Trains `configs/small_natural.py` (configs/small.py's model and budget on photo-textured
-   scenes, stereodiff_jax.data.natural) for the config's step budget (480 steps; 25 minutes
-   on 2 CPU cores here), checkpointing to runs/demo/checkpoints.
+   scenes, stereodiff_jax.data.natural) for the config's step budget (480 steps),
+   checkpointing to runs/demo/checkpoints.
    Running the demo again resumes (or, when finished, skips) the training.
-2. Evaluates the final model on held-out synthetic pairs (another seed), on the bundled
+2. Evaluates the final model on held-out synthetic and tilted-plane pairs (another seed; at
+   the same size, so they share one compiled program), on the bundled
    real Middlebury 2014 Motorcycle pair and, when ../shared/data/real exists, on the real
    evaluation set (rescaling protocol, means over pairs), next to OpenCV SGBM.
 3. Writes runs/demo/report.md, runs/demo/report.json (dataset -> initial / refined / sgbm /
@@ -21,6 +22,9 @@ import os
 import time
 
 _REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+# reverse steps of the runtime table: each count is its own compiled program (about 20 s
+# to compile here), so the table keeps the ends and the default
+RUNTIME_STEPS = (1, 4, 12)
 
 
 def main(argv=None) -> dict:
@@ -77,9 +81,11 @@ def main(argv=None) -> dict:
     reports = {
         "synthetic_heldout": timed("synthetic_heldout", lambda: evaluation.evaluate_source(
             variables, config, held_out, name="synthetic", num_steps=args.steps, out_dir=figs,
-            num_figures=2, runtime_steps=(1, 2, 4, 8, 12))),
+            num_figures=2, runtime_steps=RUNTIME_STEPS)),
+        # at the held-out pairs' size, so it runs the program they compiled
         "planes_heldout": timed("planes_heldout", lambda: evaluation.evaluate_source(
-            variables, config, PlanesStereo(size=4, max_disp=float(config.model.max_disp)),
+            variables, config, PlanesStereo(size=4, height=hw[0], width=hw[1],
+                                            max_disp=float(config.model.max_disp)),
             name="planes", num_steps=args.steps, out_dir=figs, num_figures=1)),
         "middlebury_motorcycle": timed("middlebury_motorcycle", lambda: evaluation.evaluate_source(
             variables, config, BundledMiddlebury(), name="middlebury_motorcycle",
@@ -96,8 +102,11 @@ def main(argv=None) -> dict:
     steps_cmp = {}  # the sampler matters: 1 vs 4 reverse steps on the same pairs
     t = time.perf_counter()
     for k in (1, 4):
-        r = evaluation.evaluate_source(variables, config, held_out, name="synthetic",
-                                       num_steps=k, with_sgbm=False, num_figures=0)
+        if k == int(args.steps or config.diffusion.num_steps):  # scored above, same noise
+            r = reports["synthetic_heldout"]
+        else:
+            r = evaluation.evaluate_source(variables, config, held_out, name="synthetic",
+                                           num_steps=k, with_sgbm=False, num_figures=0)
         steps_cmp[str(k)] = evaluation.headline(r)["refined"]["epe"]
     section_s["steps_1_vs_4"] = time.perf_counter() - t
     diag = timed("diagnostics", lambda: diagnostics.diagnose(
