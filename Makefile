@@ -10,7 +10,9 @@ STAMP := $(VENV)/.installed-stamp
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[test,onednn]'
+	# PYTHONWARNINGS: setuptools' build backend prints an "Editable installation" notice that
+	# reads like an error in the demo's log; pip's own warnings and errors still show
+	PYTHONWARNINGS=ignore $(PY) -m pip install --quiet -e '.[test,onednn]'
 	touch $(STAMP)
 
 install: $(STAMP)

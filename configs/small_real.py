@@ -8,8 +8,11 @@ occluding patches). Each scene draws its own largest disparity in 0.2-0.95 D, so
 Middlebury 2001's 14-28 px and KITTI's full range (after the evaluation's rescaling to
 0.94 D) are in the training distribution.
 
-A budget of hours on 2 CPU cores (8,000 steps, ~2.8 s each), meant to run in pieces: the
-learning-curve script resumes the run and the curve, and scores the real set at intervals.
+A budget of hours on 2 CPU cores, meant to run in pieces: 8,000 steps of about 1.6-2.1 s
+(the model step alone moves between 1.3 and 2.1 s on this host; the loop adds 5-18 %,
+docs/performance.md "Where a training second goes"), so 3.5-4.5 hours, where the scene
+rendering of earlier code made it 2.8 s a step (about 6.2 hours). The learning-curve script
+resumes the run and the curve, and scores the real set at intervals.
 
     python benchmarks/learning_curve.py --config configs/small_real.py --minutes 70 \\
         --eval_every_minutes 15 --workdir runs/real --out benchmarks/results/learning_curve_real

@@ -208,6 +208,15 @@ def test_pipeline_crops_consistently_and_resumes():
         np.testing.assert_array_equal(got["disp"], e["disp"])
     it3 = iter(pipeline.make_train_loader(_PositionSource(), batch_size=2, crop=(8, 16), seed=3))
     np.testing.assert_array_equal(next(it3)["disp"], first[0]["disp"])  # same seed, same data
+    # the reader threads and their buffer (data.read_threads / read_buffer) change no batch
+    for threads, buffer in ((0, 1), (3, 2)):
+        itr = iter(pipeline.make_train_loader(_PositionSource(), batch_size=2, crop=(8, 16),
+                                              seed=3, read_threads=threads, read_buffer=buffer))
+        for b in first:
+            np.testing.assert_array_equal(next(itr)["disp"], b["disp"])
+    with pytest.raises(ValueError, match="read_threads = -1"):
+        pipeline.make_train_loader(_PositionSource(), batch_size=2, crop=(8, 16), seed=3,
+                                   read_threads=-1)
     # resumed with other data (train.loop: a changed data.* field): grain refuses the saved
     # state as it is; with the new source's name in it, the loader goes on from the same
     # position, the same examples and crops read from the new source
