@@ -7,11 +7,11 @@ STAMP := $(VENV)/.installed-stamp
 
 .PHONY: demo test test-fast install clean
 
+# PYTHONWARNINGS on the install: setuptools' build backend prints an "Editable installation"
+# notice that reads like an error in the demo's log; pip's own warnings and errors still show.
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	# PYTHONWARNINGS: setuptools' build backend prints an "Editable installation" notice that
-	# reads like an error in the demo's log; pip's own warnings and errors still show
 	PYTHONWARNINGS=ignore $(PY) -m pip install --quiet -e '.[test,onednn]'
 	touch $(STAMP)
 
