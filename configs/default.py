@@ -143,6 +143,9 @@ def get_config() -> ml_collections.ConfigDict:
     # fraction drawn from the other family; rendered at synthetic_hw, natural_size pairs.
     da.natural_family = "objects"
     da.natural_mix = 0.0
+    # fraction of pairs from the "outdoor" family (a road ramping over the scene's range to
+    # a horizon, things standing on it, façades, a driving camera's exposure), drawn first
+    da.natural_outdoor = 0.0
     da.natural_size = 40000
     da.natural_max_disp_range = (0.3, 0.95)  # each scene's largest disparity, fractions of D
     # Ours: RAFT-Stereo / IGEV augmentations (pipeline.Augment; all 0 = crops only): log2

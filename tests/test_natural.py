@@ -1,6 +1,7 @@
 """Natural-statistics training data (exact disparity), its augmentations, the real-set loader
 and the rescaling protocol. NumPy only: nothing here compiles a network."""
 
+import dataclasses
 import json
 
 import cv2
@@ -42,7 +43,7 @@ def test_layered_renderer_is_exact_on_a_hand_built_scene():
 
 @pytest.mark.parametrize("family", natural.FAMILIES)
 def test_natural_scenes_are_deterministic_and_geometrically_exact(family):
-    st = natural.SceneSettings(family=family, noise=0.0, num_objects=(6, 12))
+    st = natural.SceneSettings(family=family, noise=0.0, gain_diff=0.0, num_objects=(6, 12))
     a = natural.render_natural(3, 64, 128, 32.0, st)
     b = natural.render_natural(3, 64, 128, 32.0, st)
     for k in ("left", "right", "disp", "noc"):
@@ -68,6 +69,38 @@ def test_natural_scenes_are_deterministic_and_geometrically_exact(family):
     boundary = ids[:, 1:] != ids[:, :-1]
     ratio = grad[boundary].mean() / grad[~boundary].mean()
     assert (ratio < 1.3) if family == "single_image" else (ratio > 1.5), ratio
+
+
+def test_outdoor_scenes_ramp_like_a_road_and_expose_like_two_cameras():
+    """The road's disparity is exactly linear in the row and spans most of the scene's
+    range; things stand on it at the row of their own disparity; the exposure and the two
+    cameras' gains change the views' brightness, never the geometry."""
+    st = natural.SceneSettings(family="outdoor", noise=0.0, gain_diff=0.0, exposure=(1, 1),
+                               num_objects=(6, 10))
+    H, W, D = 96, 192, 48.0
+    layers = natural.scene_layers(np.random.default_rng(4), H, W, D, st)
+    road = layers[1]
+    out = natural.render_layers(layers, H, W)
+    d, on_road = out["disp"], out["layer_left"] == 1
+    ys, xs = np.nonzero(on_road)
+    np.testing.assert_allclose(d[ys, xs], road.d0 + road.c * (ys - road.cy), rtol=1e-6)
+    assert road.c > 0 and np.ptp(d[on_road]) >= 0.8 * np.ptp(d)
+    standing = [lay for lay in layers[2:] if lay.b == 0.0]
+    assert standing
+    for lay in standing:
+        bottom = lay.box[1] - 1  # its lowest mask row: the road's row at its disparity
+        assert abs(bottom - (road.cy + (lay.d0 - road.d0) / road.c)) < 1.0
+    plain = natural.render_natural(5, H, W, D, st)
+    dark = natural.render_natural(5, H, W, D, dataclasses.replace(st, exposure=(0.4, 0.4),
+                                                                  gain_diff=0.1))
+    np.testing.assert_array_equal(dark["disp"], plain["disp"])
+    for k in ("left", "right"):
+        ratio = dark[k].astype(np.float64).sum() / plain[k].astype(np.float64).sum()
+        assert 0.4 * 0.88 < ratio < 0.4 * 1.12, (k, ratio)
+    ds = natural.NaturalStereo(size=6, height=48, width=96, max_disp=32.0, seed=2,
+                               settings=natural.SceneSettings(num_objects=(2, 4)), outdoor=0.5)
+    families = {ds[i]["id"].split("_")[1] for i in range(6)}
+    assert "outdoor" in families and "objects" in families
 
 
 def test_natural_dataset_switches_and_errors():

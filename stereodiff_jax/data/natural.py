@@ -1,6 +1,6 @@
 """Stereo pairs with natural image statistics and exact disparity, from bundled photographs.
 
-Two scene families, both rendered by one exact layered renderer (`render_layers`):
+Three scene families, all rendered by one exact layered renderer (`render_layers`):
 
 - "objects" (FlyingThings3D-like): a background surface and tens of foreground objects
   (ellipses, polygons, boxes, thin bars and rings), each a planar or curved disparity
@@ -11,6 +11,12 @@ Two scene families, both rendered by one exact layered renderer (`render_layers`
   how far each part of it moves; the right view shows the photograph warped by that map,
   and what the left view hides but the right view sees (disocclusions) is filled from
   another photograph.
+- "outdoor" (a driving camera): a ground plane from the bottom of the frame to a horizon,
+  its disparity a ramp over the scene's whole range, textured in perspective (lane marks,
+  shadows); a far background; vehicles, poles, signs, trunks standing on the road at the
+  row where its disparity equals theirs, sized by their disparity (metres x d / B); side
+  façades receding to the vanishing point; the exposure of a dark scene, a gain difference
+  between the two cameras and sensor noise (`render_natural`).
 
 The photographs are the ones scikit-image and matplotlib install (`PHOTOS`): never the
 Middlebury Motorcycle pair scikit-image also ships, nor anything of the evaluation sets.
@@ -48,7 +54,9 @@ PHOTOS = (
     ("skimage", "rocket.jpg"), ("skimage", "text.png"),
     ("matplotlib", "grace_hopper.jpg"), ("matplotlib", "Minduka_Present_Blue_Pack.png"),
 )
-FAMILIES = ("objects", "single_image")
+FAMILIES = ("objects", "single_image", "outdoor")
+# a baseline for sizing outdoor objects: a thing w metres wide at disparity d is w d / B px
+OUTDOOR_BASELINE_M = 0.54
 
 
 def _photo_path(package: str, name: str) -> str:
@@ -386,6 +394,9 @@ class SceneSettings:
       curved: probability that a surface (background or object) is curved.
       low_contrast: probability that an object's texture is weak.
       noise: sensor noise sigma in grey levels, drawn per view from U(0, noise).
+      exposure: "outdoor" only: the scene's exposure, a gain on both views from U(exposure)
+        (below 1: a dark scene).
+      gain_diff: "outdoor" only: each view's own gain differs by up to this fraction.
     """
 
     family: str = "objects"
@@ -394,6 +405,8 @@ class SceneSettings:
     curved: float = 0.4
     low_contrast: float = 0.15
     noise: float = 3.0
+    exposure: tuple = (0.35, 1.0)
+    gain_diff: float = 0.08
 
     def __post_init__(self):
         if self.family not in FAMILIES:
@@ -405,6 +418,10 @@ class SceneSettings:
         a, b = (int(v) for v in self.num_objects)
         if not 0 <= a <= b:
             raise ValueError(f"num_objects {self.num_objects} must satisfy 0 <= min <= max")
+        e0, e1 = (float(v) for v in self.exposure)
+        if not 0 < e0 <= e1 or not 0.0 <= float(self.gain_diff) < 1.0:
+            raise ValueError(f"exposure {self.exposure} must satisfy 0 < min <= max and "
+                             f"gain_diff {self.gain_diff} lie in [0, 1)")
         for name in ("curved", "low_contrast"):
             if not 0.0 <= float(getattr(self, name)) <= 1.0:
                 raise ValueError(f"{name} = {getattr(self, name)} is a probability in [0, 1]")
@@ -413,6 +430,8 @@ class SceneSettings:
 def scene_layers(rng: np.random.Generator, H: int, W: int, max_disp: float,
                  settings: SceneSettings) -> list:
     """The layers of one scene (textures included)."""
+    if settings.family == "outdoor":
+        return outdoor_layers(rng, H, W, max_disp, settings)
     margin = int(np.ceil(max_disp)) + 2
     Wc = W + margin
     top = float(rng.uniform(*settings.max_disp_range)) * max_disp
@@ -455,6 +474,158 @@ def scene_layers(rng: np.random.Generator, H: int, W: int, max_disp: float,
     return layers
 
 
+def _road_texture(rng: np.random.Generator, H: int, Wc: int, yh: int, xv: float,
+                  low_contrast: float) -> np.ndarray:
+    """The ground plane's texture on rows yh..H of the canvas, [H - yh, Wc, 3]: a photograph
+    laid on the plane in perspective (row y of the frame is a distance along the road
+    proportional to g = (H - yh) / (y - yh + 1), a column x a lateral offset (x - xv) g), with
+    lane marks and shadows drawn in the road's own coordinates."""
+    h = H - yh
+    ys, xs = np.mgrid[yh:H, 0:Wc].astype(np.float32)
+    g = np.minimum(h / (ys - yh + 1.0), 8.0)  # at most 8x compressed near the horizon
+    lateral = (xs - xv) * g / h  # lateral offset in units of the bottom row's width / h
+    along = g
+    base = photo_texture(rng, 4 * h, 2 * Wc, low_contrast=low_contrast)
+    k = float(rng.uniform(0.5, 1.5))  # the texture's scale on the road
+    mx = (base.shape[1] / 2 + lateral * h * k).astype(np.float32)
+    my = (base.shape[0] - 1 - (along - 1) * h * 0.5 * k).astype(np.float32)
+    tex = cv2.remap(base, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT_101)
+    grey = tex.mean(-1, keepdims=True)
+    tex = grey + np.float32(rng.uniform(0.0, 0.4)) * (tex - grey)  # roads are nearly grey
+    # lane marks: thin bright lines at fixed lateral offsets, dashed along the road
+    lanes = rng.uniform(0.25, 0.6) * np.arange(-2, 3) + rng.uniform(-0.1, 0.1)
+    width = float(rng.uniform(0.006, 0.015))
+    dash = float(rng.uniform(0.8, 2.5))
+    for j, x_lane in enumerate(lanes):
+        if rng.uniform() < 0.3:
+            continue
+        on = np.abs(lateral - x_lane) < width * (1.0 + 0.3 * g)
+        if j != 2:  # the side lines are dashed
+            on &= np.mod(along, dash) < 0.5 * dash
+        tex[on] = np.float32(rng.uniform(170, 240))
+    # shadows: dark convex patches in the road's coordinates
+    for _ in range(int(rng.integers(0, 4))):
+        cxs, cys = rng.uniform(-0.5, 0.5), rng.uniform(1.0, 4.0)
+        r = rng.uniform(0.1, 0.5)
+        inside = ((lateral - cxs) / r) ** 2 + ((along - cys) / (r * rng.uniform(1, 4))) ** 2 < 1
+        tex[inside] *= np.float32(rng.uniform(0.25, 0.6))
+    return np.clip(tex, 0, 255).astype(np.float32)
+
+
+def outdoor_layers(rng: np.random.Generator, H: int, W: int, max_disp: float,
+                   settings: SceneSettings) -> list:
+    """The layers of one "outdoor" scene: far background, ground plane, side façades and the
+    things that stand on the road (textures included; exact like every family).
+
+    The road's disparity is d_far + c (y - yh) below the horizon row yh, reaching the scene's
+    largest disparity on the bottom row. A thing at disparity d stands at the row where the
+    road has d, and w metres of it cover w d / B px (`OUTDOOR_BASELINE_M`).
+    """
+    margin = int(np.ceil(max_disp)) + 2
+    Wc = W + margin
+    B = OUTDOOR_BASELINE_M
+    top = float(rng.uniform(*settings.max_disp_range)) * max_disp
+    yh = int(H * rng.uniform(0.3, 0.55))
+    xv = float(rng.uniform(0.3, 0.7)) * W
+    d_far = float(rng.uniform(0.5, max(0.6, 0.04 * top)))
+    c = (top - d_far) / max(H - 1 - yh, 1)
+    full = np.ones((H, Wc), bool)
+    road_mask = np.zeros((H, Wc), bool)
+    road_mask[yh + 1:] = True
+    layers = [Layer(mask=full, d0=d_far), Layer(mask=road_mask, d0=d_far, c=c, cy=float(yh))]
+
+    def row_of(d):  # the road's row at disparity d
+        return yh + (d - d_far) / c
+
+    def far_to_near(n):  # disparities of things: many far, few near
+        return np.sort(np.exp(rng.uniform(np.log(d_far + 1.0), np.log(top), n)))
+
+    # side façades: vertical planes at a lateral offset X: d = B (x - xv) / X
+    for side in (-1, 1):
+        if rng.uniform() < 0.5:
+            continue
+        X = side * float(rng.uniform(4.0, 15.0))
+        b = B / X  # |b| <= 0.14 px / px: a contraction
+        height_m = float(rng.uniform(4.0, 25.0))
+        x_near = xv + X * top / B  # where the façade reaches the scene's largest disparity
+        x_far = xv + X * (d_far + 1.0) / B
+        xa, xb = sorted((float(np.clip(x_near, 0, Wc - 1)), float(np.clip(x_far, 0, Wc - 1))))
+        if xb - xa < 4:
+            continue
+        pts = []
+        for x in (xa, xb, xb, xa):
+            d = B * (x - xv) / X
+            pts.append((x, row_of(d) if len(pts) in (2, 3) else row_of(d) - height_m * d / B))
+        mask = np.zeros((H, Wc), np.uint8)
+        cv2.fillPoly(mask, [np.round(np.array(pts)).astype(np.int32)], 1)
+        mask = mask.astype(bool)
+        if mask[:, :W].any():
+            layers.append(Layer(mask=mask, d0=B * (xa - xv) / X, b=b, cx=xa, x0=xa, x1=xb))
+
+    n = int(rng.integers(settings.num_objects[0], settings.num_objects[1] + 1))
+    for d in far_to_near(n):
+        d = float(d)
+        px = d / B  # px per metre at this disparity
+        y_b = row_of(d)
+        kind = rng.choice(4, p=(0.45, 0.25, 0.15, 0.15))  # vehicle, pole / sign, trunk, box
+        lateral = float(rng.uniform(-9.0, 9.0))
+        x_c = xv + lateral * px
+        mask = np.zeros((H, Wc), np.uint8)
+
+        def box(xc, w, yb, h):  # a w x h px rectangle standing on row yb, centred on xc
+            cv2.rectangle(mask, (int(xc - w / 2), int(yb - h)), (int(xc + w / 2), int(yb)), 1, -1)
+
+        if kind == 0:  # a vehicle: body and cabin
+            w, h = rng.uniform(1.6, 2.1) * px, rng.uniform(0.7, 1.1) * px
+            box(x_c, w, y_b, h)
+            box(x_c, w * rng.uniform(0.5, 0.8), y_b - h, rng.uniform(0.4, 0.7) * px)
+        elif kind == 1:  # a pole, half of them with a sign
+            w = max(rng.uniform(0.08, 0.3) * px, 1.0)
+            h = rng.uniform(3.0, 7.0) * px
+            box(x_c, w, y_b, h)
+            if rng.uniform() < 0.5:
+                r = rng.uniform(0.3, 0.5) * px
+                if rng.uniform() < 0.5:
+                    cv2.circle(mask, (int(x_c), int(y_b - h)), max(int(r), 1), 1, -1)
+                else:
+                    cv2.rectangle(mask, (int(x_c - r), int(y_b - h - r)), (int(x_c + r),
+                                  int(y_b - h + r)), 1, -1)
+        elif kind == 2:  # a trunk and its crown
+            w = max(rng.uniform(0.2, 0.6) * px, 1.0)
+            h = rng.uniform(2.0, 5.0) * px
+            box(x_c, w, y_b, h)
+            r = rng.uniform(1.0, 2.5) * px
+            cv2.ellipse(mask, (int(x_c), int(y_b - h)), (max(int(r), 1), max(int(0.7 * r), 1)),
+                        0, 0, 360, 1, -1)
+        else:  # a box: a wall, a bin, a kerb stone
+            w, h = rng.uniform(0.5, 4.0) * px, rng.uniform(0.3, 2.0) * px
+            box(x_c, w, y_b, h)
+        mask = mask.astype(bool)
+        if mask[:, :W].any():
+            layers.append(Layer(mask=mask, d0=d))
+    # textures: a photograph per layer on its box (+2 px), the road in perspective
+    for k, lay in enumerate(layers):
+        y0, y1, x0, x1 = lay.box
+        win = (max(y0 - 2, 0), min(y1 + 2, H), max(x0 - 2, 0), min(x1 + 2, Wc))
+        lay.origin = win[0], win[2]
+        if k == 1:
+            lay.origin = (yh, 0)
+            lay.texture = _road_texture(rng, H, Wc, yh, xv, settings.low_contrast)
+        else:
+            lay.texture = photo_texture(rng, H, Wc, window=win,
+                                        low_contrast=settings.low_contrast if k else 0.0)
+    if rng.uniform() < 0.7:  # a sky: bright, smooth, above a ragged skyline
+        sky = layers[0].texture
+        skyline = yh - np.abs(np.cumsum(rng.normal(0, 1.5, Wc))) - rng.uniform(0, 0.3) * yh
+        rows = np.arange(sky.shape[0])[:, None] + layers[0].origin[0]
+        cols = slice(layers[0].origin[1], layers[0].origin[1] + sky.shape[1])
+        above = rows < skyline[None, cols]
+        shade = np.float32(rng.uniform(150, 250)) * rng.uniform(0.85, 1.05, 3).astype(np.float32)
+        grad = (1.0 - 0.25 * rows / max(yh, 1)).astype(np.float32)[..., None]
+        sky[:] = np.where(above[..., None], shade * grad, sky)
+    return layers
+
+
 def render_natural(seed: int, height: int, width: int, max_disp: float,
                    settings: SceneSettings = SceneSettings()) -> dict:
     """One natural scene: dict(left, right uint8 [H, W, 3], disp float32 [H, W], valid (all
@@ -462,10 +633,15 @@ def render_natural(seed: int, height: int, width: int, max_disp: float,
     rng = np.random.default_rng([seed, 31])
     layers = scene_layers(rng, height, width, float(max_disp), settings)
     out = render_layers(layers, height, width)
+    gains = (1.0, 1.0)
+    if settings.family == "outdoor":  # a driving camera: exposure, two cameras' gains
+        g = float(rng.uniform(*settings.exposure))
+        gains = tuple(g * (1.0 + float(rng.uniform(-1, 1)) * settings.gain_diff) for _ in "lr")
     views = []
-    for key in ("left", "right"):
+    for key, gain in zip(("left", "right"), gains):
         sigma = float(rng.uniform(0, settings.noise)) if settings.noise > 0 else 0.0
-        v = out[key] + (rng.normal(0, sigma, out[key].shape).astype(np.float32) if sigma else 0)
+        v = out[key] * np.float32(gain) if gain != 1.0 else out[key]
+        v = v + (rng.normal(0, sigma, v.shape).astype(np.float32) if sigma else 0)
         views.append(np.clip(np.round(v), 0, 255).astype(np.uint8))
     return {"left": views[0], "right": views[1], "disp": out["disp"],
             "valid": np.ones((height, width), bool), "noc": out["noc"]}
@@ -479,7 +655,9 @@ class NaturalStereo:
       size: number of pairs; height, width: the frame; max_disp: the model's D.
       seed: pair i uses the seed [seed, i].
       settings: the scene family and its ranges (`SceneSettings`).
-      mix: fraction of pairs from the other family (0: all `settings.family`).
+      mix: fraction of pairs from the other family (0: all `settings.family`); the other
+        family of "objects" is "single_image" and of the other two "objects".
+      outdoor: fraction of pairs from the "outdoor" family, drawn first (then `mix`).
     """
 
     size: int = 1000
@@ -489,6 +667,7 @@ class NaturalStereo:
     seed: int = 0
     settings: SceneSettings = SceneSettings()
     mix: float = 0.0
+    outdoor: float = 0.0
 
     def __len__(self) -> int:
         return self.size
@@ -497,8 +676,10 @@ class NaturalStereo:
         if not 0 <= int(i) < self.size:
             raise IndexError(f"natural pair {i} outside [0, {self.size})")
         settings = self.settings
-        if self.mix and np.random.default_rng([self.seed, int(i), 5]).uniform() < self.mix:
-            other = FAMILIES[1 - FAMILIES.index(settings.family)]
+        if self.outdoor and np.random.default_rng([self.seed, int(i), 7]).uniform() < self.outdoor:
+            settings = dataclasses.replace(settings, family="outdoor")
+        elif self.mix and np.random.default_rng([self.seed, int(i), 5]).uniform() < self.mix:
+            other = "single_image" if settings.family == "objects" else "objects"
             settings = dataclasses.replace(settings, family=other)
         s = render_natural(self.seed * 1_000_003 + int(i), self.height, self.width,
                            self.max_disp, settings)

@@ -80,7 +80,8 @@ def build_source(config: ml_collections.ConfigDict, which: str = "train"):
         return NaturalStereo(size=size, height=hw[0], width=hw[1],
                              max_disp=float(config.model.max_disp),
                              seed=int(d.synthetic_seed) + (0 if which == "train" else 1),
-                             settings=settings, mix=float(d.get("natural_mix", 0.0)))
+                             settings=settings, mix=float(d.get("natural_mix", 0.0)),
+                             outdoor=float(d.get("natural_outdoor", 0.0)))
     if name == "sceneflow":
         return datasets.SceneFlow(d.sceneflow_root, "train" if which == "train" else "test",
                                   passes=tuple(d.sceneflow_passes),
