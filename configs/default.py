@@ -146,6 +146,9 @@ def get_config() -> ml_collections.ConfigDict:
     # fraction of pairs from the "outdoor" family (a road ramping over the scene's range to
     # a horizon, things standing on it, façades, a driving camera's exposure), drawn first
     da.natural_outdoor = 0.0
+    # a folder of your own photographs to texture the natural scenes with, instead of the
+    # bundled ones (every image file under it; "" = the bundled ones)
+    da.photos = ""
     da.natural_size = 40000
     da.natural_max_disp_range = (0.3, 0.95)  # each scene's largest disparity, fractions of D
     # Ours: RAFT-Stereo / IGEV augmentations (pipeline.Augment; all 0 = crops only): log2

@@ -103,6 +103,43 @@ def test_outdoor_scenes_ramp_like_a_road_and_expose_like_two_cameras():
     assert "outdoor" in families and "objects" in families
 
 
+def test_a_folder_of_photographs_replaces_the_bundled_ones(tmp_path):
+    """data.photos=DIR: every image under it, read like the bundled ones (16-bit scaled,
+    grey expanded); scenes cut their textures from them; bad folders and files are named."""
+    from configs import small
+    from stereodiff_jax.train import loop as train_loop
+
+    bundled = natural.photo_bank()
+    (tmp_path / "sub").mkdir()
+    cv2.imwrite(str(tmp_path / "a.png"), bundled[1][..., ::-1].astype(np.uint8))  # brick
+    cv2.imwrite(str(tmp_path / "sub" / "b.png"), (bundled[4][..., ::-1] * 257).astype(np.uint16))
+    cv2.imwrite(str(tmp_path / "c.jpg"), bundled[2][..., 0].astype(np.uint8))  # grey camera
+    (tmp_path / "notes.txt").write_text("not a photograph")
+    bank = natural.photo_bank(str(tmp_path))
+    assert len(bank) == 3 and all(b.dtype == np.float32 and b.shape[2] == 3 for b in bank)
+    np.testing.assert_array_equal(bank[0], bundled[1])
+    np.testing.assert_allclose(bank[2], bundled[4], atol=1.0)  # sub/b.png, 16 bits -> 8
+    st = natural.SceneSettings(num_objects=(2, 4), photos=str(tmp_path))
+    mine = natural.render_natural(1, 48, 96, 16.0, st)
+    theirs = natural.render_natural(1, 48, 96, 16.0, dataclasses.replace(st, photos=""))
+    np.testing.assert_array_equal(mine["disp"], theirs["disp"])  # the same geometry
+    assert np.abs(mine["left"].astype(int) - theirs["left"]).mean() > 5  # other textures
+    cfg = small.get_config()
+    cfg.data.train, cfg.data.natural_size, cfg.data.photos = "natural", 2, str(tmp_path)
+    assert train_loop.build_source(cfg, "train").settings.photos == str(tmp_path)
+    with pytest.raises(ValueError, match="is not a folder"):
+        natural.SceneSettings(photos=str(tmp_path / "missing"))
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ValueError, match="holds no image files"):
+        natural.SceneSettings(photos=str(tmp_path / "empty"))
+    (tmp_path / "empty" / "broken.png").write_bytes(b"\x89PNG\r\n\x1a\n truncated")
+    with pytest.raises(ValueError, match="broken.png is not a readable image"):
+        natural.photo_bank(str(tmp_path / "empty"))
+    cfg.data.photos = str(tmp_path / "empty")  # refused when the run builds its data
+    with pytest.raises(ValueError, match="config.data.*broken.png"):
+        train_loop.build_source(cfg, "train")
+
+
 def test_natural_dataset_switches_and_errors():
     ds = natural.NaturalStereo(size=4, height=48, width=96, max_disp=32.0, seed=2,
                                settings=natural.SceneSettings(num_objects=(2, 4)), mix=0.5)

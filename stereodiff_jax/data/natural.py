@@ -91,13 +91,33 @@ def _without_icc_profile(data: bytes) -> bytes:
     return b"".join(out)
 
 
-@functools.lru_cache(maxsize=1)
-def photo_bank() -> tuple:
-    """The bundled photographs as float32 RGB [h, w, 3] in [0, 255] (grey ones expanded),
-    each at most 512 px on its longer side. Loaded once per process."""
+PHOTO_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
+
+
+def photo_files(folder: str) -> list:
+    """The image files under `folder` (any depth, sorted), for `photos=folder`."""
+    if not os.path.isdir(folder):
+        raise ValueError(f"data.photos = {folder!r} is not a folder")
+    files = sorted(os.path.join(root, n) for root, _, names in os.walk(folder)
+                   for n in names if n.lower().endswith(PHOTO_SUFFIXES))
+    if not files:
+        raise ValueError(f"data.photos = {folder!r} holds no image files "
+                         f"({', '.join(PHOTO_SUFFIXES)})")
+    return files
+
+
+@functools.lru_cache(maxsize=4)
+def photo_bank(folder: str = "") -> tuple:
+    """The photographs textures are cut from, as float32 RGB [h, w, 3] in [0, 255] (grey
+    ones expanded, 16-bit ones scaled to 8 bits), each at most 512 px on its longer side:
+    the bundled ones (`PHOTOS`), or with `folder` every image file under it instead (a
+    user's own collection; about 2.4 MB of memory per photograph). Loaded once per process."""
+    if folder:
+        paths = [(path, None) for path in photo_files(folder)]
+    else:
+        paths = [(_photo_path(package, name), package) for package, name in PHOTOS]
     out = []
-    for package, name in PHOTOS:
-        path = _photo_path(package, name)
+    for path, package in paths:
         try:
             with open(path, "rb") as f:
                 data = f.read()
@@ -105,9 +125,11 @@ def photo_bank() -> tuple:
             data = b""
         img = cv2.imdecode(np.frombuffer(_without_icc_profile(data), np.uint8),
                            cv2.IMREAD_COLOR) if data else None
-        if img is None:
+        if img is None and package is not None:
             raise FileNotFoundError(f"bundled photograph {path} ({package}) is missing or "
                                     "unreadable: reinstall the package")
+        if img is None:
+            raise ValueError(f"data.photos: {path} is not a readable image")
         img = img[..., ::-1].astype(np.float32)
         f = 512.0 / max(img.shape[:2])
         if f < 1:
@@ -117,15 +139,15 @@ def photo_bank() -> tuple:
 
 
 @functools.lru_cache(maxsize=None)
-def _is_grey(index: int) -> bool:
+def _is_grey(index: int, folder: str = "") -> bool:
     """Whether photograph `index` of the bank is grey (its colours within 2 grey levels of
     their mean on average)."""
-    src = photo_bank()[index]
+    src = photo_bank(folder)[index]
     return float(np.abs(src - src.mean(-1, keepdims=True)).mean()) < 2.0
 
 
 def photo_texture(rng: np.random.Generator, h: int, w: int, *,
-                  low_contrast: float = 0.0, window=None) -> np.ndarray:
+                  low_contrast: float = 0.0, window=None, photos: str = "") -> np.ndarray:
     """A random view of a random photograph: float32 [h, w, 3] in [0, 255].
 
     Scale 2^U(-1, 0.7) source pixels per texture pixel, rotation U(-45, 45) degrees half of the time,
@@ -136,8 +158,9 @@ def photo_texture(rng: np.random.Generator, h: int, w: int, *,
 
     window: (y0, y1, x0, x1), only that part of the [h, w] texture ([y1 - y0, x1 - x0, 3]);
     the same random draws, so the window shows the pixels the whole texture has there (the
-    grey test and the weak-texture mean are taken over the window)."""
-    bank = photo_bank()
+    grey test and the weak-texture mean are taken over the window).
+    photos: a folder of the user's photographs instead of the bundled ones (`photo_bank`)."""
+    bank = photo_bank(photos)
     pick = int(rng.integers(len(bank)))
     src = bank[pick]
     sh, sw = src.shape[:2]
@@ -157,7 +180,7 @@ def photo_texture(rng: np.random.Generator, h: int, w: int, *,
                          borderMode=cv2.BORDER_REFLECT_101)
     tex = tex[..., rng.permutation(3)]
     grey = tex.mean(-1, keepdims=True)
-    if _is_grey(pick):  # a grey photograph: tint it
+    if _is_grey(pick, photos):  # a grey photograph: tint it
         tex = grey * rng.uniform(0.5, 1.2, 3).astype(np.float32)
     else:
         sat = np.float32(rng.uniform(0.3, 1.3))
@@ -397,6 +420,8 @@ class SceneSettings:
       exposure: "outdoor" only: the scene's exposure, a gain on both views from U(exposure)
         (below 1: a dark scene).
       gain_diff: "outdoor" only: each view's own gain differs by up to this fraction.
+      photos: a folder of photographs to cut textures from instead of the bundled ones
+        (every image file under it; "" = the bundled ones).
     """
 
     family: str = "objects"
@@ -407,8 +432,11 @@ class SceneSettings:
     noise: float = 3.0
     exposure: tuple = (0.35, 1.0)
     gain_diff: float = 0.08
+    photos: str = ""
 
     def __post_init__(self):
+        if self.photos:
+            photo_files(self.photos)  # a clear error now, not in a reader thread
         if self.family not in FAMILIES:
             raise ValueError(f"natural scene family {self.family!r} is not one of {FAMILIES}")
         lo, hi = (float(v) for v in self.max_disp_range)
@@ -460,14 +488,14 @@ def scene_layers(rng: np.random.Generator, H: int, W: int, max_disp: float,
         lay.origin = windows[-1][0], windows[-1][2]
     if settings.family == "objects":
         for k, (lay, win) in enumerate(zip(layers, windows)):
-            lay.texture = photo_texture(rng, H, Wc, window=win,
+            lay.texture = photo_texture(rng, H, Wc, window=win, photos=settings.photos,
                                         low_contrast=settings.low_contrast if k else 0.0)
     else:
-        photo = photo_texture(rng, H, Wc)
+        photo = photo_texture(rng, H, Wc, photos=settings.photos)
         # which layer the left view shows on the canvas: there a layer wears the photograph;
         # where it is hidden in the left view it wears another one (what disocclusions show)
         _, top_id = _nearest_layer(layers, H, Wc)
-        fill = photo_texture(rng, H, Wc)
+        fill = photo_texture(rng, H, Wc, photos=settings.photos)
         for k, (lay, (y0, y1, x0, x1)) in enumerate(zip(layers, windows)):
             lay.texture = np.where((top_id[y0:y1, x0:x1] == k)[..., None],
                                    photo[y0:y1, x0:x1], fill[y0:y1, x0:x1])
@@ -475,7 +503,7 @@ def scene_layers(rng: np.random.Generator, H: int, W: int, max_disp: float,
 
 
 def _road_texture(rng: np.random.Generator, H: int, Wc: int, yh: int, xv: float,
-                  low_contrast: float) -> np.ndarray:
+                  low_contrast: float, photos: str = "") -> np.ndarray:
     """The ground plane's texture on rows yh..H of the canvas, [H - yh, Wc, 3]: a photograph
     laid on the plane in perspective (row y of the frame is a distance along the road
     proportional to g = (H - yh) / (y - yh + 1), a column x a lateral offset (x - xv) g), with
@@ -485,7 +513,7 @@ def _road_texture(rng: np.random.Generator, H: int, Wc: int, yh: int, xv: float,
     g = np.minimum(h / (ys - yh + 1.0), 8.0)  # at most 8x compressed near the horizon
     lateral = (xs - xv) * g / h  # lateral offset in units of the bottom row's width / h
     along = g
-    base = photo_texture(rng, 4 * h, 2 * Wc, low_contrast=low_contrast)
+    base = photo_texture(rng, 4 * h, 2 * Wc, low_contrast=low_contrast, photos=photos)
     k = float(rng.uniform(0.5, 1.5))  # the texture's scale on the road
     mx = (base.shape[1] / 2 + lateral * h * k).astype(np.float32)
     my = (base.shape[0] - 1 - (along - 1) * h * 0.5 * k).astype(np.float32)
@@ -610,9 +638,10 @@ def outdoor_layers(rng: np.random.Generator, H: int, W: int, max_disp: float,
         lay.origin = win[0], win[2]
         if k == 1:
             lay.origin = (yh, 0)
-            lay.texture = _road_texture(rng, H, Wc, yh, xv, settings.low_contrast)
+            lay.texture = _road_texture(rng, H, Wc, yh, xv, settings.low_contrast,
+                                        settings.photos)
         else:
-            lay.texture = photo_texture(rng, H, Wc, window=win,
+            lay.texture = photo_texture(rng, H, Wc, window=win, photos=settings.photos,
                                         low_contrast=settings.low_contrast if k else 0.0)
     if rng.uniform() < 0.7:  # a sky: bright, smooth, above a ragged skyline
         sky = layers[0].texture

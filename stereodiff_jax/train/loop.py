@@ -68,12 +68,16 @@ def build_source(config: ml_collections.ConfigDict, which: str = "train"):
                                variety=synthetic_variety(config) if which == "train"
                                else Variety())
     if name == "natural":
+        from stereodiff_jax.data import natural
         from stereodiff_jax.data.natural import NaturalStereo, SceneSettings
 
         try:
             settings = SceneSettings(
                 family=str(d.get("natural_family", "objects")),
-                max_disp_range=tuple(d.get("natural_max_disp_range", (0.3, 0.95))))
+                max_disp_range=tuple(d.get("natural_max_disp_range", (0.3, 0.95))),
+                photos=str(d.get("photos", "") or ""))
+            if settings.photos:  # read them here, so a bad file stops the run before it starts
+                natural.photo_bank(settings.photos)
         except ValueError as e:
             raise ValueError(f"config.data.natural_*: {e}") from None
         size = int(d.get("natural_size", 40000)) if which == "train" else max(int(d.val_size), 1)
