@@ -455,6 +455,15 @@ class SceneSettings:
                 raise ValueError(f"{name} = {getattr(self, name)} is a probability in [0, 1]")
 
 
+def _texture_window(lay: Layer, H: int, Wc: int) -> tuple:
+    """The canvas window (y0, y1, x0, x1) a layer's texture covers: its mask's box and 2 px
+    around it (what bilinear look-ups reach); sets the layer's `origin` to its corner."""
+    y0, y1, x0, x1 = lay.box
+    win = (max(y0 - 2, 0), min(y1 + 2, H), max(x0 - 2, 0), min(x1 + 2, Wc))
+    lay.origin = win[0], win[2]
+    return win
+
+
 def scene_layers(rng: np.random.Generator, H: int, W: int, max_disp: float,
                  settings: SceneSettings) -> list:
     """The layers of one scene (textures included)."""
@@ -480,12 +489,7 @@ def scene_layers(rng: np.random.Generator, H: int, W: int, max_disp: float,
         d0 = float(rng.uniform(lo, top))
         layers.append(Layer(mask=mask, d0=d0, **_surface(rng, mask, d0, max(lo * 0.9, 0.5),
                                                           top, settings.curved)))
-    # Each texture covers its mask's box and 2 px around it (what bilinear look-ups reach).
-    windows = []
-    for lay in layers:
-        y0, y1, x0, x1 = lay.box
-        windows.append((max(y0 - 2, 0), min(y1 + 2, H), max(x0 - 2, 0), min(x1 + 2, Wc)))
-        lay.origin = windows[-1][0], windows[-1][2]
+    windows = [_texture_window(lay, H, Wc) for lay in layers]
     if settings.family == "objects":
         for k, (lay, win) in enumerate(zip(layers, windows)):
             lay.texture = photo_texture(rng, H, Wc, window=win, photos=settings.photos,
@@ -633,9 +637,7 @@ def outdoor_layers(rng: np.random.Generator, H: int, W: int, max_disp: float,
             layers.append(Layer(mask=mask, d0=d))
     # textures: a photograph per layer on its box (+2 px), the road in perspective
     for k, lay in enumerate(layers):
-        y0, y1, x0, x1 = lay.box
-        win = (max(y0 - 2, 0), min(y1 + 2, H), max(x0 - 2, 0), min(x1 + 2, Wc))
-        lay.origin = win[0], win[2]
+        win = _texture_window(lay, H, Wc)
         if k == 1:
             lay.origin = (yh, 0)
             lay.texture = _road_texture(rng, H, Wc, yh, xv, settings.low_contrast,

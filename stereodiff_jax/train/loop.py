@@ -68,8 +68,7 @@ def build_source(config: ml_collections.ConfigDict, which: str = "train"):
                                variety=synthetic_variety(config) if which == "train"
                                else Variety())
     if name == "natural":
-        from stereodiff_jax.data import natural
-        from stereodiff_jax.data.natural import NaturalStereo, SceneSettings
+        from stereodiff_jax.data.natural import NaturalStereo, SceneSettings, photo_bank
 
         try:
             settings = SceneSettings(
@@ -77,7 +76,7 @@ def build_source(config: ml_collections.ConfigDict, which: str = "train"):
                 max_disp_range=tuple(d.get("natural_max_disp_range", (0.3, 0.95))),
                 photos=str(d.get("photos", "") or ""))
             if settings.photos:  # read them here, so a bad file stops the run before it starts
-                natural.photo_bank(settings.photos)
+                photo_bank(settings.photos)
         except ValueError as e:
             raise ValueError(f"config.data.natural_*: {e}") from None
         size = int(d.get("natural_size", 40000)) if which == "train" else max(int(d.val_size), 1)
