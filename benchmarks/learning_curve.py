@@ -82,7 +82,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--eval_pairs", type=int, default=8, help="held-out synthetic pairs")
     ap.add_argument("--datasets", default=None,
                     help="comma-separated held-out sets to score (default: synthetic, planes, "
-                         "motorcycle, and real when its folder exists)")
+                         "motorcycle, and real when its folder exists; outdoor when named)")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="config override, e.g. --set train.num_steps=2000 (Python literal)")
     args = ap.parse_args(argv)
@@ -99,9 +99,10 @@ def main(argv=None) -> dict:
     apply_overrides(config, parse_overrides(args.set))
     os.makedirs(os.path.dirname(os.path.abspath(args.out)) or ".", exist_ok=True)
     json_path = args.out + ".json"
-    sources = held_out_sources(config, args.eval_pairs, with_real=True)
-    wanted = ([n for n in args.datasets.split(",") if n] if args.datasets is not None
-              else list(sources))
+    asked = [n for n in args.datasets.split(",") if n] if args.datasets is not None else None
+    sources = held_out_sources(config, args.eval_pairs, with_real=True,
+                               with_outdoor=asked is not None and "outdoor" in asked)
+    wanted = asked if asked is not None else list(sources)
     unknown = set(wanted) - set(sources)
     if unknown:
         raise SystemExit(f"--datasets: unknown {sorted(unknown)}; choose from {sorted(sources)}")

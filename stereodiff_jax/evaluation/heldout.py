@@ -9,7 +9,12 @@ Used by the learning curves (benchmarks/learning_curve.py) and the ablation runn
   - `real`: the real evaluation set (20 pairs, `datasets.RealPairs`), when its folder
     exists: `REAL_ROOT` (../shared/data/real beside the repository, or the
     STEREODIFF_REAL_ROOT variable), scored with the rescaling protocol and reported as
-    means over pairs.
+    means over pairs;
+  - `outdoor` (only when asked for, `with_outdoor`): driving-like scenes of the natural
+    generator's "outdoor" family (a road ramping over the range to a horizon, things on it)
+    with a seed no config trains or validates on (synthetic_seed + OUTDOOR_SEED_OFFSET), at
+    a KITTI-like aspect (OUTDOOR_HW): where two real KITTI pairs are too few to tell two
+    models apart.
 """
 
 from __future__ import annotations
@@ -19,14 +24,18 @@ from typing import Optional
 
 REAL_ROOT = os.environ.get("STEREODIFF_REAL_ROOT") or os.path.join(
     os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))), "..", "shared", "data", "real")
-RESCALED = ("real",)  # sources scored with the rescaling protocol, as means over pairs
+RESCALED = ("real",)
+OUTDOOR_SEED_OFFSET = 101  # training uses synthetic_seed, validation synthetic_seed + 1
+OUTDOOR_HW = (192, 640)  # sources scored with the rescaling protocol, as means over pairs
 
 METRICS = ("epe", "bad_3px", "d1")
 REGIONS = ("all", "edge", "non_edge")
 
 
-def held_out_sources(config, pairs: int, with_real: bool = False) -> dict:
-    """{name: source}; `with_real` adds "real" when its folder exists."""
+def held_out_sources(config, pairs: int, with_real: bool = False,
+                     with_outdoor: bool = False) -> dict:
+    """{name: source}; `with_real` adds "real" when its folder exists, `with_outdoor` adds
+    "outdoor" (`pairs` scenes)."""
     from stereodiff_jax.data.datasets import BundledMiddlebury
     from stereodiff_jax.data.synthetic import SyntheticStereo
     from stereodiff_jax.data.synthetic_planes import PlanesStereo
@@ -44,6 +53,15 @@ def held_out_sources(config, pairs: int, with_real: bool = False) -> dict:
         from stereodiff_jax.data.datasets import RealPairs
 
         out["real"] = RealPairs(REAL_ROOT)
+    if with_outdoor:
+        from stereodiff_jax.data.natural import NaturalStereo, SceneSettings
+
+        out["outdoor"] = NaturalStereo(
+            size=pairs, height=OUTDOOR_HW[0], width=OUTDOOR_HW[1], max_disp=D,
+            seed=int(config.data.synthetic_seed) + OUTDOOR_SEED_OFFSET,
+            settings=SceneSettings(family="outdoor",
+                                   max_disp_range=tuple(config.data.get(
+                                       "natural_max_disp_range", (0.3, 0.95)))))
     return out
 
 
