@@ -1,6 +1,6 @@
 """Renders a cloud.ply of own-pair mode as a picture (matplotlib, a 3-D scatter).
 
-    python evaluate.py --checkpoint weights/small_real \
+    python evaluate.py --checkpoint weights/small_outdoor \
         --left ../shared/data/real/kitti2015_000000/im0.png \
         --right ../shared/data/real/kitti2015_000000/im1.png \
         --calib docs/calib/kitti2015_000000.txt --out runs/cloud_k15

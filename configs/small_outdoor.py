@@ -4,12 +4,14 @@ Starts from weights/small_real (configs/small_real.py's model) and trains every 
 same photo-textured scenes with 30 % of the pairs from the "outdoor" family
 (stereodiff_jax.data.natural: a road ramping over the scene's range to a horizon, things
 standing on it, façades, a driving camera's exposure), at a lower learning rate, since the
-weights are trained already. docs/kitti.md says why. A budget of hours on 2 CPU cores
-(4,000 steps, 2.0-2.5 s each), run in resumable pieces:
+weights are trained already. docs/kitti.md says why. weights/small_outdoor is this recipe's
+100 training minutes on 2 CPU cores (3,499 of the 4,000 steps, 1.3-2.0 s each; the learning
+rate is then at about 9 % of its peak), run in resumable pieces of any length:
 
-    python benchmarks/learning_curve.py --config configs/small_outdoor.py --minutes 25 \\
-        --eval_every_minutes 25 --datasets real --workdir runs/outdoor \\
+    python benchmarks/learning_curve.py --config configs/small_outdoor.py --minutes 100 \\
+        --eval_every_minutes 34 --datasets real --workdir runs/outdoor \\
         --out benchmarks/results/learning_curve_outdoor
+    python -m stereodiff_jax.cli.weights --checkpoint runs/outdoor --out weights/small_outdoor
 """
 
 from configs import small_real

@@ -314,9 +314,27 @@ def test_the_real_set_is_found_beside_the_repository(monkeypatch):
     assert "real" not in heldout.held_out_sources(smoke.get_config(), 2, with_real=True)
 
 
-def test_the_shipped_real_weights_load_with_their_recipe():
-    """weights/small_real: the variables read, every parameter finite, and the saved config
-    is the one configs/small_real.py builds (a checkpoint of another config is refused)."""
+def test_the_outdoor_held_out_set_is_outdoor_and_of_an_unseen_seed():
+    """heldout's "outdoor" set: only when asked for, driving scenes at the KITTI-like size,
+    and pairs no training or validation source of the config can draw."""
+    from configs import small_outdoor
+    from stereodiff_jax.evaluation import heldout
+    from stereodiff_jax.train.loop import build_source
+
+    config = small_outdoor.get_config()
+    assert "outdoor" not in heldout.held_out_sources(config, 1)
+    src = heldout.held_out_sources(config, 1, with_outdoor=True)["outdoor"]
+    s = src[0]
+    assert s["left"].shape[:2] == heldout.OUTDOOR_HW and "outdoor" in s["id"]
+    seeds = {build_source(config, w).seed for w in ("train", "val")}
+    assert src.seed not in seeds and src.outdoor == 0.0 and src.mix == 0.0
+
+
+@pytest.mark.parametrize("name", ["small_real", "small_outdoor"])
+def test_the_shipped_real_weights_load_with_their_recipe(name):
+    """weights/small_real and weights/small_outdoor: the variables read, every parameter
+    finite, and the saved config is the one configs/<name>.py builds (a checkpoint of
+    another config is refused)."""
     import os
 
     import jax
@@ -325,10 +343,10 @@ def test_the_shipped_real_weights_load_with_their_recipe():
     from stereodiff_jax.config import load_config
 
     repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    variables, config = restore_variables(os.path.join(repo, "weights", "small_real"))
+    variables, config = restore_variables(os.path.join(repo, "weights", name))
     leaves = jax.tree_util.tree_leaves(variables["params"])
     assert sum(x.size for x in leaves) == 2059234
     assert all(np.isfinite(np.asarray(x)).all() for x in leaves)
     check_compatible(config.to_dict(), load_config(os.path.join(
-        repo, "configs", "small_real.py")).to_dict(), "weights/small_real")
+        repo, "configs", f"{name}.py")).to_dict(), f"weights/{name}")
     assert config.data.train == "natural"
