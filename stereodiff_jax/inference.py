@@ -4,7 +4,8 @@ Pipeline: normalise to [-1, 1], pad (top and right, reflected) to multiples of 6
 run the stereo part once, take the finest scale's condition, run the deterministic sparse
 sampler over `sampling_indices(num_steps)` (exactly num_steps U-Net calls), denormalise,
 resize to the input resolution when the U-Net ran at a stride, and crop the pad away.
-One compiled program per (input shape, step count, settings).
+One compiled program per (input shape, settings): the step count is data (the sampler's
+index table, `SHARED_STEPS` columns), so 1 to 12 steps share a program.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ from stereodiff_jax.models.stereodiffuer import (
     StereoDiffuer,
     init_model_variables,
 )
-from stereodiff_jax.diffusion.sampler import reverse_sample
+from stereodiff_jax.diffusion.sampler import index_table, reverse_sample, reverse_sample_table
 from stereodiff_jax.runtime import host_memory
 
 
@@ -48,14 +49,29 @@ def init_variables(config: ml_collections.ConfigDict, key: jax.Array) -> dict:
     return init_model_variables(model_config(config), key, int(h), int(w))
 
 
-def start_state(settings: SamplerSettings, schedule, cond, noise):
+# Step counts up to this many share one compiled predict program per shape (the paper's
+# runtime table ends at 12); a larger count compiles a table of its own length.
+SHARED_STEPS = 12
+
+
+def start_state(settings: SamplerSettings, schedule, cond, noise, j_max=None):
     """The sampler's start y^[j_max]: pure noise ("noise", the paper) or the initial map in
     the diffusion's space (norm(D_ini), the condition's last channel) noised to j_max in
-    closed form ("dini", SDEdit-style: the signal fraction training saw there)."""
+    closed form ("dini", SDEdit-style: the signal fraction training saw there).
+    j_max: the largest index when the indices are data (a traced scalar); else
+    max(settings.indices)."""
     if settings.start == "dini":
-        j0 = jnp.full((noise.shape[0],), max(settings.indices), jnp.int32)
+        j = max(settings.indices) if j_max is None else j_max
+        j0 = jnp.full((noise.shape[0],), j, jnp.int32)
         return sched_lib.q_sample(schedule, cond[..., -1], j0, noise)
     return noise
+
+
+def step_table(settings: SamplerSettings) -> np.ndarray:
+    """settings.indices as the sampler's index table (`sampler.index_table`), at least
+    `SHARED_STEPS` columns long."""
+    n = max(SHARED_STEPS, len(settings.indices))
+    return index_table(settings.indices, n, settings.num_timesteps)
 
 
 def sample_keys(key: jax.Array, num_samples: int) -> jax.Array:
@@ -66,10 +82,12 @@ def sample_keys(key: jax.Array, num_samples: int) -> jax.Array:
     return jnp.stack([key] + [jax.random.fold_in(key, k) for k in range(1, num_samples)])
 
 
-def predict_padded(variables, left, right, keys, *, settings: SamplerSettings,
+def predict_padded(variables, left, right, keys, table=None, *, settings: SamplerSettings,
                    with_guided: bool = False):
     """The jit-able core. left/right float [-1, 1], [B, H, W, 3] with H, W multiples of 64;
     keys [K, 2]: one start-noise key per sample.
+    table: the sampler's indices as data (`step_table`; settings.indices then None), so
+    one program serves every step count; None: settings.indices, fixed in the program.
 
     The stereo part and the condition run once; the K samplers run as ONE batch of K x B
     on the leading axis (a single scan). Returns (refined [B, H, W], initial [B, H, W],
@@ -101,13 +119,19 @@ def predict_padded(variables, left, right, keys, *, settings: SamplerSettings,
         outs = (refined, out.disp_init[-1], resize_map(out.confidence[-1], H, W),
                 jnp.zeros_like(refined))
         return outs + (out.guided[-1],) if with_guided else outs
-    y_init = start_state(settings, schedule, cond_k, noise.reshape(K * B, hr, wr))
+    if (table is None) == (settings.indices is None):
+        raise ValueError("give the sampler's indices either in settings or as a table")
+    y_init = start_state(settings, schedule, cond_k, noise.reshape(K * B, hr, wr),
+                         j_max=None if table is None else table[0, 0])
 
     def denoise_fn(y, j, c):
         return model.apply(variables, y, j, c, method=StereoDiffuer.denoise)
 
-    y0 = reverse_sample(denoise_fn, schedule, settings.indices, y_init, cond_k,
-                        clip_y0=(-1.0, 1.0) if settings.clip_y0 else None)
+    clip = (-1.0, 1.0) if settings.clip_y0 else None
+    if table is None:
+        y0 = reverse_sample(denoise_fn, schedule, settings.indices, y_init, cond_k, clip_y0=clip)
+    else:
+        y0 = reverse_sample_table(denoise_fn, schedule, table, y_init, cond_k, clip_y0=clip)
     maps = denormalize_disparity(resize_map(y0, H, W), cfg.max_disp).reshape(K, B, H, W)
     refined = maps[0] if K == 1 else jnp.mean(maps, axis=0)
     spread = jnp.std(maps, axis=0)
@@ -184,14 +208,14 @@ def _size(n: int) -> str:
 _compiled: dict = {}
 
 
-def _compiled_predict(variables, lp, rp, key, settings: SamplerSettings, size: tuple,
+def _compiled_predict(variables, lp, rp, key, table, settings: SamplerSettings, size: tuple,
                       memory_budget: Optional[int], with_guided: bool = False):
     """The compiled predict for these shapes, refused before it runs when XLA's own memory
     estimate of the program exceeds `memory_budget` bytes (never an out-of-memory crash)."""
     tree = jax.tree_util.tree_structure(variables)
-    k = (tree, lp.shape, key.shape, settings, with_guided)
+    k = (tree, lp.shape, key.shape, table.shape, settings, with_guided)
     if k not in _compiled:
-        _compiled[k] = _predict_jit.lower(variables, lp, rp, key, settings=settings,
+        _compiled[k] = _predict_jit.lower(variables, lp, rp, key, table, settings=settings,
                                           with_guided=with_guided).compile()
     exe = _compiled[k]
     if memory_budget is not None:
@@ -251,22 +275,25 @@ def predict(variables, left: np.ndarray, right: np.ndarray, *,
       keys: [K, 2] start-noise keys, overriding `key` / `num_samples` (tests: equal keys
         must give zero spread).
       with_guided: also return the finest initial map through guided upsampling
-        (`Prediction.guided`; needs model.cond_dini_guided). Off, the compiled program is
-        the one `export` serialises.
+        (`Prediction.guided`; needs model.cond_dini_guided). Off, the program computes
+        what `export`'s serialised one does (which fixes the step count in the program).
 
     Returns:
       A `Prediction` with `refined`, `initial` and `confidence`, each [H, W] float32.
     """
     settings = SamplerSettings.from_config(config, num_steps)
+    # the indices travel as data: every step count up to SHARED_STEPS runs one program
+    table = jnp.asarray(step_table(settings))
+    settings = dataclasses.replace(settings, indices=None)
     if key is None:
         key = jax.random.PRNGKey(int(config.diffusion.eval_seed))
     lp, rp, pad = prepare_pair(left, right, pad_fill or PAD_FILL)
     lp, rp = jnp.asarray(lp), jnp.asarray(rp)
     keys = sample_keys(key, int(num_samples)) if keys is None else jnp.asarray(keys)
     budget = available_memory_bytes() if memory_budget == -1 else memory_budget
-    exe = _compiled_predict(variables, lp, rp, keys, settings, np.shape(left)[:2], budget,
-                            with_guided=with_guided)
-    outs = exe(variables, lp, rp, keys)
+    exe = _compiled_predict(variables, lp, rp, keys, table, settings, np.shape(left)[:2],
+                            budget, with_guided=with_guided)
+    outs = exe(variables, lp, rp, keys, table)
     r, i, c, sd, *g = [np.asarray(unpad(np.asarray(x)[0], pad), np.float32) for x in outs]
     return Prediction(refined=r, initial=i, confidence=c, samples_std=sd,
                       guided=g[0] if g else None)

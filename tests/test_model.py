@@ -159,6 +159,8 @@ def test_k_samples_one_program_one_stereo_pass(config, fit, monkeypatch):
     k4 = inference.predict(variables, l, r, config=config, num_steps=2, num_samples=4)
     again = inference.predict(variables, l, r, config=config, num_steps=2, num_samples=4)
     assert len(inference._compiled) == n0 + 1  # one program for K = 4, compiled once
+    inference.predict(variables, l, r, config=config, num_steps=5, num_samples=4)
+    assert len(inference._compiled) == n0 + 1  # the step count is data: the same program
     np.testing.assert_array_equal(k4.refined, again.refined)
     sd = k4.samples_std
     assert sd.shape == (H, W) and np.isfinite(sd).all() and (sd >= 0).all()

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from stereodiff_jax.diffusion import schedule as S
-from stereodiff_jax.diffusion.sampler import reverse_sample
+from stereodiff_jax.diffusion.sampler import index_table, reverse_sample, reverse_sample_table
 
 SCHED = S.cosine_schedule()
 REF = S.cosine_schedule_np()
@@ -141,3 +141,30 @@ def test_return_all_gives_every_evaluation_largest_index_first():
     np.testing.assert_allclose(traj[:, 0, 0], [0.8, 0.355, 0.088, 0.0], atol=1e-6)
     np.testing.assert_array_equal(final, traj[-1])
     np.testing.assert_array_equal(reverse_sample(den, SCHED, idx, jnp.zeros((2, 5)), None), final)
+
+
+def test_index_table_runs_every_step_count_in_one_program_as_the_static_sampler_does():
+    """The indices as data (`index_table`): one traced program for 1..12 steps and a table
+    longer than the indices, each equal to `reverse_sample` over the same static indices."""
+    traces = []
+
+    def den(y, j, cond):  # depends on y, j and the condition, so every step shows
+        return jnp.tanh(0.7 * y + cond + (j.astype(jnp.float32) / 1000.0)[:, None])
+
+    @jax.jit
+    def table_fn(table, y, cond):
+        traces.append(1)
+        return reverse_sample_table(den, SCHED, table, y, cond, clip_y0=(-0.9, 0.9))
+
+    y = jax.random.normal(jax.random.PRNGKey(7), (2, 5))
+    cond = jax.random.uniform(jax.random.PRNGKey(8), (2, 5), minval=-0.5, maxval=0.5)
+    for indices in _index_sets():
+        table = index_table(indices, 12, 1000)
+        assert (table[0] >= 0).sum() == len(indices)
+        want = reverse_sample(den, SCHED, indices, y, cond, clip_y0=(-0.9, 0.9))
+        np.testing.assert_allclose(table_fn(table, y, cond), want, rtol=0, atol=1e-6)
+    assert len(traces) == 1
+    np.testing.assert_array_equal(index_table((0, 88, 355, 800), 6, 1000),
+                                  [[800, 355, 88, 0, -1, -1], [355, 88, 0, 0, -1, -1]])
+    with pytest.raises(ValueError, match="4 indices do not fit a table of length 3"):
+        index_table((0, 88, 355, 800), 3, 1000)

@@ -22,8 +22,8 @@ import os
 import time
 
 _REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-# reverse steps of the runtime table: each count is its own compiled program (about 20 s
-# to compile here), so the table keeps the ends and the default
+# reverse steps of the runtime table: the step count is data to `predict`, so these run the
+# program the held-out pairs compiled
 RUNTIME_STEPS = (1, 4, 12)
 
 

@@ -61,21 +61,33 @@ def _diagnose_core(variables, left, right, gt, key, *, settings: SamplerSettings
         variables, y, jv, c, method=StereoDiffuer.denoise), schedule, settings.indices, y_init,
         cond, clip_y0=clip, return_all=True)
     gt_n = resize_map(normalize_disparity(jnp.clip(gt, 0.0, cfg.max_disp), cfg.max_disp), hr, wr)
-    tf, sens = [], []
-    for j in tf_indices:
-        y_j = sched_lib.q_sample(schedule, gt_n, jnp.full((B,), j, jnp.int32), noise)
-        tf.append(px(den(y_j, j)))
-        sens.append(jnp.abs(px(den(gt_n, j)) - px(den(jnp.zeros_like(gt_n), j))))
+    # The probes' 3 x len(tf_indices) + 2 U-Net calls run as ONE batch (a network traced
+    # once instead of once per call: a fraction of the compile): per j, y^[j] teacher-forced,
+    # norm(gt) and zeros; then the noise at j_max with C and with C' zeroed.
     jmax = max(settings.indices)
     no_cprime = cond.at[..., :-1].set(0.0)
-    dep_c = jnp.abs(px(den(noise, jmax)) - px(den(noise, jmax, no_cprime)))
+    ys, js, cs = [], [], []
+    for j in tf_indices:
+        y_j = sched_lib.q_sample(schedule, gt_n, jnp.full((B,), j, jnp.int32), noise)
+        ys += [y_j, gt_n, jnp.zeros_like(gt_n)]
+        js += [j] * 3
+        cs += [cond] * 3
+    ys += [noise, noise]
+    js += [jmax, jmax]
+    cs += [cond, no_cprime]
+    jv = jnp.concatenate([jnp.full((B,), j, jnp.int32) for j in js])
+    probe = px(model.apply(variables, jnp.concatenate(ys), jv, jnp.concatenate(cs),
+                           method=StereoDiffuer.denoise)).reshape((len(ys), B, H, W))
+    tf = [probe[3 * t] for t in range(len(tf_indices))]
+    sens = [jnp.abs(probe[3 * t + 1] - probe[3 * t + 2]) for t in range(len(tf_indices))]
+    dep_c = jnp.abs(probe[-2] - probe[-1])
     return {
         "initial": out.disp_init[-1],
         "refined": px(final),
         "trajectory": jnp.stack([px(t) for t in traj]),  # [n, B, H, W]
         "teacher_forced": jnp.stack(tf),  # [len(tf_indices), B, H, W]
-        "sensitivity_y": jnp.stack([resize_map(s, H, W) for s in sens]),
-        "dependence_cprime": resize_map(dep_c, H, W),
+        "sensitivity_y": jnp.stack(sens),
+        "dependence_cprime": dep_c,
     }
 
 

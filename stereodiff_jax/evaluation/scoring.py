@@ -190,12 +190,14 @@ def evaluate_source(variables, config, source, *, name: str, num_steps: Optional
     if runtime_steps and n:
         s = source[0]
         rt = {}
+        # the program the scoring ran (every step count shares it; the guided map with it)
+        kw = dict(config=config, with_guided="guided" in accs)
         for k in runtime_steps:
-            inference.predict(variables, s["left"], s["right"], config=config, num_steps=k)
+            inference.predict(variables, s["left"], s["right"], num_steps=k, **kw)
             t = time.perf_counter()
             reps = 2
             for _ in range(reps):
-                inference.predict(variables, s["left"], s["right"], config=config, num_steps=k)
+                inference.predict(variables, s["left"], s["right"], num_steps=k, **kw)
             rt[str(k)] = (time.perf_counter() - t) / reps
         report["runtime_s"] = {"per_pair": rt, "image_size": list(s["left"].shape[:2]),
                                "device": str(jax.devices()[0].device_kind)}
