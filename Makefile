@@ -8,11 +8,13 @@ STAMP := $(VENV)/.installed-stamp
 .PHONY: demo test test-fast install clean
 
 # PYTHONWARNINGS on the install: setuptools' build backend prints an "Editable installation"
-# notice that reads like an error in the demo's log; pip's own warnings and errors still show.
+# notice that reads like an error in the demo's log. pip at -qq prints errors only: an index
+# configured on the host without a folder for every package gives one "Location ... is
+# ignored" WARNING per package (127 lines in a fresh demo's log), which a user reads as errors.
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --quiet --upgrade pip
-	PYTHONWARNINGS=ignore $(PY) -m pip install --quiet -e '.[test,onednn]'
+	$(PY) -m pip install -qq --upgrade pip
+	PYTHONWARNINGS=ignore $(PY) -m pip install -qq -e '.[test,onednn]'
 	touch $(STAMP)
 
 install: $(STAMP)
