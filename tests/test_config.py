@@ -72,3 +72,43 @@ def test_a_run_config_is_parsed_once_into_typed_settings():
         bad[section][name] = value
         with pytest.raises(ValueError, match=message):
             parse_run(bad)
+
+
+def test_averaged_weights_are_the_weighted_mean_and_other_networks_are_refused(tmp_path):
+    """`cli.weights --average`: every array is the fractions' mean of the folders'; a folder
+    of another network (here another D) is refused, naming the field."""
+    import numpy as np
+
+    from stereodiff_jax.cli import weights as weights_cli
+    from stereodiff_jax.train.weights import save_weights
+
+    src = os.path.join(REPO, "weights", "small_synthetic")
+    variables, config = load_weights(src)
+    tripled = {k: _scaled(variables.get(k, {}), 3.0) for k in ("params", "batch_stats")}
+    save_weights(tripled, config, str(tmp_path / "b"))
+    weights_cli.main(["--average", f"{src},{tmp_path / 'b'}", "--fractions", "0.75,0.25",
+                      "--out", str(tmp_path / "mean")])
+    mean, mean_cfg = load_weights(str(tmp_path / "mean"))
+    assert mean_cfg.to_dict() == config.to_dict()
+    import jax
+
+    for a, m in zip(jax.tree_util.tree_leaves(variables), jax.tree_util.tree_leaves(mean)):
+        np.testing.assert_allclose(m, 1.5 * np.asarray(a), rtol=1e-6, atol=1e-7)  # .75 + .25 * 3
+    with open(tmp_path / "mean" / "info.json") as f:
+        assert json.load(f)["fractions"] == [0.75, 0.25]
+    other = config.copy_and_resolve_references()
+    other.model.max_disp = 128
+    save_weights(variables, other, str(tmp_path / "c"))
+    from stereodiff_jax.train.weights import average_weights
+
+    with pytest.raises(ValueError, match="model.max_disp"):
+        average_weights([src, str(tmp_path / "c")])
+    with pytest.raises(ValueError, match="summing to 1"):  # refused before anything loads
+        average_weights([src, str(tmp_path / "b")], [0.5, 0.6])
+
+
+def _scaled(tree, f):
+    import jax
+    import numpy as np
+
+    return jax.tree_util.tree_map(lambda x: (np.asarray(x) * f).astype(np.asarray(x).dtype), tree)
