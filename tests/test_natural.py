@@ -330,9 +330,10 @@ def test_the_outdoor_held_out_set_is_outdoor_and_of_an_unseen_seed():
     assert src.seed not in seeds and src.outdoor == 0.0 and src.mix == 0.0
 
 
-@pytest.mark.parametrize("name", ["small_real", "small_outdoor", "small_outdoor2"])
+@pytest.mark.parametrize("name", ["small_real", "small_outdoor", "small_outdoor2",
+                                  "small_outdoor3"])
 def test_the_shipped_real_weights_load_with_their_recipe(name):
-    """weights/small_real, small_outdoor and small_outdoor2: the variables read, every parameter
+    """weights/small_real, small_outdoor, small_outdoor2 and 3: the variables read, every parameter
     finite, and the saved config is the one configs/<name>.py builds (a checkpoint of
     another config is refused)."""
     import os
