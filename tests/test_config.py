@@ -99,7 +99,7 @@ def test_averaged_weights_are_the_weighted_mean_and_other_networks_are_refused(t
     other = config.copy_and_resolve_references()
     other.model.max_disp = 128
     save_weights(variables, other, str(tmp_path / "c"))
-    from stereodiff_jax.train.weights import average_weights
+    from stereodiff_jax.train.checkpoint import average_weights
 
     with pytest.raises(ValueError, match="model.max_disp"):
         average_weights([src, str(tmp_path / "c")])

@@ -3,7 +3,7 @@
     python -m stereodiff_jax.cli.weights --checkpoint runs/curve_long --out weights/small_synthetic \
         --info "trained_on=procedural synthetic pairs (configs/small.py)"
 
-or the mean of weights folders of one network and lineage (`train.weights.average_weights`):
+or the mean of weights folders of one network and lineage (`train.checkpoint.average_weights`):
 
     python -m stereodiff_jax.cli.weights --average weights/small_outdoor2,weights/small_outdoor3 \
         --out weights/small_outdoor23
@@ -17,8 +17,8 @@ from __future__ import annotations
 import argparse
 import os
 
-from stereodiff_jax.train.checkpoint import Checkpointer, restore_variables
-from stereodiff_jax.train.weights import average_weights, save_weights
+from stereodiff_jax.train.checkpoint import Checkpointer, average_weights, restore_variables
+from stereodiff_jax.train.weights import save_weights
 
 
 def main(argv=None):

@@ -87,34 +87,3 @@ def load_weights(path: str):
                              f"network needs {tuple(leaf.shape)}")
     variables = jax.tree_util.tree_unflatten(treedef, [data[k] for k in keys])
     return variables, config
-
-
-def average_weights(paths, fractions=None):
-    """(variables, config) of the weighted mean of weights folders of one network (a "model
-    soup": Wortsman et al., 2022), every array averaged, the first folder's config.
-
-    Meant for runs that fine-tuned one another (one lineage, so their weights lie in one
-    basin); folders whose model or diffusion settings differ are refused, naming the fields.
-    fractions: one per folder, summing to 1 (equal when None).
-    """
-    from stereodiff_jax.train.checkpoint import config_differences
-
-    paths = list(paths)
-    if len(paths) < 2:
-        raise ValueError(f"averaging needs at least two weights folders, got {paths}")
-    fractions = [1.0 / len(paths)] * len(paths) if fractions is None else [float(f) for f in fractions]
-    if len(fractions) != len(paths) or min(fractions) < 0 or abs(sum(fractions) - 1.0) > 1e-6:
-        raise ValueError(f"fractions {fractions} must be one non-negative number per folder "
-                         f"({len(paths)}) summing to 1")
-    loaded = [load_weights(p) for p in paths]
-    first_vars, first_cfg = loaded[0]
-    for p, (_, cfg) in zip(paths[1:], loaded[1:]):
-        diffs = config_differences(first_cfg.to_dict(), cfg.to_dict())
-        if diffs:
-            raise ValueError(f"{p} is another network than {paths[0]}:\n  " + "\n  ".join(diffs))
-    trees = [v for v, _ in loaded]
-    mean = jax.tree_util.tree_map(
-        lambda *xs: np.sum([np.float64(f) * np.asarray(x, np.float64)
-                            for f, x in zip(fractions, xs)], axis=0).astype(np.asarray(xs[0]).dtype),
-        *trees)
-    return mean, first_cfg
