@@ -235,10 +235,62 @@ def _compiled_predict(variables, lp, rp, key, table, settings: SamplerSettings, 
 PAD_FILL = "reflect"
 
 
-def prepare_pair(left: np.ndarray, right: np.ndarray, pad_fill: Optional[str] = None):
+def padded_size(height: int, width: int) -> tuple[int, int]:
+    """(H, W) of a height x width pair after `predict`'s pad to multiples of 64."""
+    return (int(height) + (-int(height)) % SIZE_MULTIPLE,
+            int(width) + (-int(width)) % SIZE_MULTIPLE)
+
+
+def shape_buckets(sizes, *, compile_cost_px: float = 750_000, max_growth: float = 1.5,
+                  max_search: int = 14) -> dict:
+    """{padded (H, W): (H, W) to pad it to}: which of the padded sizes in `sizes` (one entry
+    per pair, repeats counted) share a compiled program, the smaller padded up to a larger.
+
+    Each distinct size is one program to compile, which on a CPU weighs like a whole
+    prediction of about `compile_cost_px` pixels (here about 15 s against 2e-5 s per pixel
+    for 4 steps of the small config); padding a pair up costs its extra pixels every time.
+    Among the subsets of the distinct sizes that can serve as buckets, the one of least
+    total cost (compiles + the pixels predicted) is chosen, every size going to the
+    smallest bucket that holds it and grows its area at most `max_growth` times (so no pair
+    is mostly padding). Exhaustive up to `max_search` distinct sizes; beyond that every
+    size keeps its own program.
+    """
+    counts: dict = {}
+    for hw in sizes:
+        hw = (int(hw[0]), int(hw[1]))
+        counts[hw] = counts.get(hw, 0) + 1
+    distinct = sorted(counts)
+    identity = {hw: hw for hw in distinct}
+    if len(distinct) <= 1 or len(distinct) > max_search:
+        return identity
+
+    def area(hw):
+        return hw[0] * hw[1]
+
+    fits = {s: [b for b in distinct if b[0] >= s[0] and b[1] >= s[1]
+                and area(b) <= max_growth * area(s)] for s in distinct}
+    best_cost, best = None, identity
+    for mask in range(1, 2 ** len(distinct)):
+        chosen = {b for i, b in enumerate(distinct) if mask >> i & 1}
+        cost, assign = compile_cost_px * len(chosen), {}
+        for s in distinct:
+            options = [b for b in fits[s] if b in chosen]
+            if not options:
+                break
+            assign[s] = min(options, key=lambda b: (area(b), b))
+            cost += counts[s] * area(assign[s])
+        else:
+            if best_cost is None or cost < best_cost:
+                best_cost, best = cost, assign
+    return best
+
+
+def prepare_pair(left: np.ndarray, right: np.ndarray, pad_fill: Optional[str] = None,
+                 pad_size: Optional[tuple] = None):
     """uint8 RGB pair -> padded float [-1, 1] batch of one, plus the Padding.
 
     pad_fill: "reflect" (default) or "constant" (zeros = mid grey).
+    pad_size: pad up to this (H, W) (multiples of 64) instead of the next multiples of 64.
     """
     left, right = check_image_array(left, "left"), check_image_array(right, "right")
     check_stereo_pair(left, right)
@@ -246,8 +298,8 @@ def prepare_pair(left: np.ndarray, right: np.ndarray, pad_fill: Optional[str] = 
     r = np.asarray(right, np.float32) / 127.5 - 1.0
     # Reflected, not grey, padding: training never sees constant rows, and a constant band
     # shifts GroupNorm's per-image statistics; the pad is cropped away after.
-    lp, pad = pad_to_multiple(l, SIZE_MULTIPLE, fill=pad_fill or PAD_FILL)
-    rp, _ = pad_to_multiple(r, SIZE_MULTIPLE, fill=pad_fill or PAD_FILL)
+    lp, pad = pad_to_multiple(l, SIZE_MULTIPLE, fill=pad_fill or PAD_FILL, size=pad_size)
+    rp, _ = pad_to_multiple(r, SIZE_MULTIPLE, fill=pad_fill or PAD_FILL, size=pad_size)
     return lp[None], rp[None], pad
 
 
@@ -255,7 +307,8 @@ def predict(variables, left: np.ndarray, right: np.ndarray, *,
             config: ml_collections.ConfigDict, num_steps: int = 4,
             key: Optional[jax.Array] = None, pad_fill: Optional[str] = None,
             memory_budget: Optional[int] = -1, num_samples: int = 1,
-            keys: Optional[jax.Array] = None, with_guided: bool = False) -> Prediction:
+            keys: Optional[jax.Array] = None, with_guided: bool = False,
+            pad_size: Optional[tuple] = None) -> Prediction:
     """Predicts the disparity of a rectified pair of any size.
 
     Args:
@@ -277,6 +330,9 @@ def predict(variables, left: np.ndarray, right: np.ndarray, *,
       with_guided: also return the finest initial map through guided upsampling
         (`Prediction.guided`; needs model.cond_dini_guided). Off, the program computes
         what `export`'s serialised one does (which fixes the step count in the program).
+      pad_size: pad to this (H, W), multiples of 64 no smaller than the pair's own padded
+        size, so pairs of several sizes run one compiled program (`shape_buckets`); the
+        pad is cropped away as usual.
 
     Returns:
       A `Prediction` with `refined`, `initial` and `confidence`, each [H, W] float32.
@@ -287,7 +343,7 @@ def predict(variables, left: np.ndarray, right: np.ndarray, *,
     settings = dataclasses.replace(settings, indices=None)
     if key is None:
         key = jax.random.PRNGKey(int(config.diffusion.eval_seed))
-    lp, rp, pad = prepare_pair(left, right, pad_fill or PAD_FILL)
+    lp, rp, pad = prepare_pair(left, right, pad_fill or PAD_FILL, pad_size)
     lp, rp = jnp.asarray(lp), jnp.asarray(rp)
     keys = sample_keys(key, int(num_samples)) if keys is None else jnp.asarray(keys)
     budget = available_memory_bytes() if memory_budget == -1 else memory_budget

@@ -179,5 +179,13 @@ def test_real_set_mode_rescales_and_reports_means_over_pairs(tmp_path):
     assert set(means["all"]["beats_sgbm"]) >= {"initial", "refined"}
     text = (out / "report.md").read_text()
     assert "| all | 2 | refined |" in text and "| far | 0.501 |" in text
+    # shape buckets: both pairs already pad to 64 x 128, so one program and the same maps
+    bucketed = evaluate.main(["--config", NET_CONFIG, "--dataset", "real", "--root",
+                              str(tmp_path / "real"), "--out", str(tmp_path / "out_b"),
+                              "--steps", "1", "--num_figures", "0", "--no_sgbm",
+                              "--shape_buckets"])["real"]["details"]
+    assert bucketed["padded_sizes"] == ["64x128"] and rep["details"]["padded_sizes"] is None
+    for r in bucketed["per_pair"]:
+        assert r["refined"] == pairs[r["id"]]["refined"]
     with pytest.raises(SystemExit, match="needs --root"):
         evaluate.main(["--config", NET_CONFIG, "--dataset", "real"])

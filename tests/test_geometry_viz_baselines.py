@@ -99,3 +99,35 @@ def test_reflect_pad_mirrors_rows_and_unpads_exactly():
     assert q.shape == (8, 8, 3) and geometry.unpad(q, qpad).shape == (2, 3, 3)
     with pytest.raises(ValueError, match="fill"):
         geometry.pad_to_multiple(x, 8, fill="wrap")
+
+
+def test_pad_to_a_given_size_unpads_exactly_and_refuses_a_smaller_one():
+    x = np.arange(50 * 60, dtype=np.float32).reshape(50, 60)
+    p, pad = geometry.pad_to_multiple(x, 64, fill="reflect", size=(128, 192))
+    assert p.shape == (128, 192) and pad == geometry.Padding(top=78, bottom=0, left=0, right=132)
+    np.testing.assert_array_equal(geometry.unpad(p, pad), x)
+    for bad in ((64, 100), (32, 64), (128, 0)):  # not multiples, or below 64 x 64
+        with pytest.raises(ValueError, match="own padded size"):
+            geometry.pad_to_multiple(x, 64, size=bad)
+
+
+def test_shape_buckets_minimise_compiles_plus_pixels_within_the_growth_cap():
+    from stereodiff_jax.inference import padded_size, shape_buckets
+
+    assert padded_size(50, 65) == (64, 128) and padded_size(64, 64) == (64, 64)
+    a, b = (64, 64), (64, 128)  # areas 4096 and 8192: b grows a by 2x
+    # merged: 1 compile + 2 x 8192 px; apart: 2 compiles + 4096 + 8192 px
+    assert shape_buckets([a, b], compile_cost_px=10_000, max_growth=2.0) == {a: b, b: b}
+    assert shape_buckets([a, b], compile_cost_px=1_000, max_growth=2.0) == {a: a, b: b}
+    assert shape_buckets([a, b], compile_cost_px=10_000, max_growth=1.5) == {a: a, b: b}
+    # the real set's 20 padded sizes at D = 64 (7 distinct) share 4 programs
+    real = ([(512, 960), (320, 1088), (384, 1216), (384, 512), (256, 320)]
+            + [(384, 448)] * 12 + [(320, 384)] * 3)
+    got = shape_buckets(real)
+    assert got == {(512, 960): (512, 960), (384, 1216): (384, 1216), (320, 1088): (384, 1216),
+                   (384, 512): (384, 512), (384, 448): (384, 512), (320, 384): (320, 384),
+                   (256, 320): (320, 384)}
+    for s, t in got.items():
+        assert t[0] >= s[0] and t[1] >= s[1] and t[0] * t[1] <= 1.5 * s[0] * s[1]
+    many = [(64, 64 * k) for k in range(1, 17)]  # beyond the exhaustive search: unchanged
+    assert shape_buckets(many) == {s: s for s in many}

@@ -7,7 +7,8 @@
 2. Evaluates the final model on held-out synthetic and tilted-plane pairs (another seed; at
    the same size, so they share one compiled program), on the bundled
    real Middlebury 2014 Motorcycle pair and, when ../shared/data/real exists, on the real
-   evaluation set (rescaling protocol, means over pairs), next to OpenCV SGBM.
+   evaluation set (rescaling protocol, means over pairs; its pairs padded to 4 shared sizes,
+   `inference.shape_buckets`, so 4 programs compile instead of 7), next to OpenCV SGBM.
 3. Writes runs/demo/report.md, runs/demo/report.json (dataset -> initial / refined / sgbm /
    guided, the refinement's guided-upsampling cue alone with model.cond_dini_guided ->
    metric names of `metrics.disparity_errors`, pooled over all valid pixels; the
@@ -98,7 +99,7 @@ def main(argv=None) -> dict:
 
         reports["real"] = timed("real", lambda: evaluation.evaluate_source(
             variables, config, RealPairs(REAL_ROOT), name="real", num_steps=args.steps,
-            out_dir=figs, num_figures=2, rescale=True))
+            out_dir=figs, num_figures=2, rescale=True, shape_buckets=True))
     steps_cmp = {}  # the sampler matters: 1 vs 4 reverse steps on the same pairs
     t = time.perf_counter()
     for k in (1, 4):

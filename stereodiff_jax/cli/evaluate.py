@@ -73,6 +73,9 @@ def _parse(argv):
     ap.add_argument("--num_figures", type=int, default=4)
     ap.add_argument("--runtime_steps", default="", help="e.g. 1,2,4,8,12: time predict per pair")
     ap.add_argument("--no_sgbm", action="store_true")
+    ap.add_argument("--shape_buckets", action="store_true",
+                    help="pad pairs of several sizes to a few shared sizes, so fewer programs "
+                         "compile (the real set: 4 instead of 7; maps move a little)")
     ap.add_argument("--left")
     ap.add_argument("--right")
     ap.add_argument("--kitti_submission", default=None)
@@ -289,7 +292,8 @@ def main(argv=None):
         variables, config, source, name=args.dataset, num_steps=args.steps,
         max_pairs=args.max_pairs, out_dir=args.out, num_figures=args.num_figures,
         with_sgbm=not args.no_sgbm, runtime_steps=rt, progress=True,
-        uncertainty_samples=args.uncertainty or 0, rescale=args.dataset == "real")
+        uncertainty_samples=args.uncertainty or 0, rescale=args.dataset == "real",
+        shape_buckets=args.shape_buckets)
     os.makedirs(args.out, exist_ok=True)
     full = {args.dataset: dict(evaluation.headline(report), details=report)}
     if args.dataset == "real":

@@ -45,14 +45,23 @@ def _spatial_axes(ndim: int, axes: Optional[Sequence[int]]) -> tuple[int, int]:
     raise ValueError(f"cannot infer the spatial axes of a rank-{ndim} array; pass axes=")
 
 
-def padding_for(height: int, width: int, multiple: int, *, mode: str = "top_right") -> Padding:
-    """The pad that brings (height, width) up to the next multiple of `multiple`."""
+def padding_for(height: int, width: int, multiple: int, *, mode: str = "top_right",
+                size: Optional[Sequence[int]] = None) -> Padding:
+    """The pad that brings (height, width) up to the next multiple of `multiple`, or up to
+    `size` = (H, W): multiples of `multiple`, each at least that next multiple."""
     if not isinstance(multiple, (int, np.integer)) or multiple < 1:
         raise ValueError(f"multiple must be a positive int, got {multiple!r}")
     if height < 1 or width < 1:
         raise ValueError(f"image size {height} x {width} must be positive")
     ph = (-height) % multiple
     pw = (-width) % multiple
+    if size is not None:
+        H, W = (int(v) for v in size)
+        if H % multiple or W % multiple or H < height + ph or W < width + pw:
+            raise ValueError(f"pad size {H} x {W} must be multiples of {multiple} no smaller "
+                             f"than {height + ph} x {width + pw} (the {height} x {width} "
+                             f"image's own padded size)")
+        ph, pw = H - height, W - width
     if mode == "top_right":
         return Padding(top=ph, bottom=0, left=0, right=pw)
     if mode == "bottom_right":
@@ -70,6 +79,7 @@ def pad_to_multiple(
     mode: str = "top_right",
     value: float = 0.0,
     fill: str = "constant",
+    size: Optional[Sequence[int]] = None,
 ):
     """Pads the spatial axes of `x` with `value` up to multiples of `multiple`.
 
@@ -82,6 +92,7 @@ def pad_to_multiple(
       fill: "constant" (with `value`) or "reflect" (mirror without repeating the border
         row; falls back to "symmetric" where the pad is wider than the image). A top pad by
         vertical reflection is itself a valid rectified stereo pair.
+      size: pad up to this (height, width) instead of the next multiples (`padding_for`).
 
     Returns:
       (padded, Padding) where `unpad(padded, padding)` gives back `x` exactly.
@@ -89,7 +100,7 @@ def pad_to_multiple(
     xp = _xp(x)
     x = xp.asarray(x)
     ha, wa = _spatial_axes(x.ndim, axes)
-    pad = padding_for(int(x.shape[ha]), int(x.shape[wa]), multiple, mode=mode)
+    pad = padding_for(int(x.shape[ha]), int(x.shape[wa]), multiple, mode=mode, size=size)
     if pad.is_zero:
         return x, pad
     cfg = [(0, 0)] * x.ndim

@@ -106,7 +106,8 @@ def evaluate_source(variables, config, source, *, name: str, num_steps: Optional
                     num_figures: int = 4, with_sgbm: bool = True,
                     runtime_steps: Sequence[int] = (), key=None,
                     pad_fill: Optional[str] = None, progress: bool = False,
-                    uncertainty_samples: int = 0, rescale: bool = False) -> dict:
+                    uncertainty_samples: int = 0, rescale: bool = False,
+                    shape_buckets: bool = False) -> dict:
     """Scores `source` and returns {"methods": {method: summary}, "per_pair", "runtime_s",
     "num_pairs", "gt_beyond_max_disp_fraction", "ndisp_above_max_disp"}.
 
@@ -122,6 +123,10 @@ def evaluate_source(variables, config, source, *, name: str, num_steps: Optional
       maps upsampled back (bilinear) and divided by s, so every error is in pixels of the
       stored pair; every pixel with ground truth is scored, and SGBM runs at the native
       size over `sgbm_range(max GT)` disparities.
+    shape_buckets: pairs of several sizes padded to a few shared sizes
+      (`inference.shape_buckets`), so fewer programs are compiled: for sets like the real
+      one, where most pairs have a padded size of their own (the maps move a little with
+      the wider pad, so the option is off by default; the report says which it was).
     "per_pair": one `_pair_record` per pair with ground truth (EPE, bad-2, bad-3 on all and
     noc pixels per method); `real_summary` turns it into means over pairs and SGBM wins.
     """
@@ -148,6 +153,11 @@ def evaluate_source(variables, config, source, *, name: str, num_steps: Optional
         from stereodiff_jax.evaluation.uncertainty import UncertaintyAccumulator
 
         unc = UncertaintyAccumulator()
+    buckets = None
+    if shape_buckets and n:
+        sizes = [inference.padded_size(*_input_size(source[i], rescale, D)) for i in range(n)]
+        table = inference.shape_buckets(sizes)
+        buckets = [table[hw] for hw in sizes]
     pairs = range(n)
     if progress:
         from tqdm import tqdm
@@ -161,7 +171,8 @@ def evaluate_source(variables, config, source, *, name: str, num_steps: Optional
             range_check.update(s)
         pred = predict_rescaled(variables, s["left"], s["right"], scale, config=config,
                                 num_steps=steps, key=key, pad_fill=pad_fill,
-                                num_samples=max(K, 1), with_guided="guided" in accs)
+                                num_samples=max(K, 1), with_guided="guided" in accs,
+                                pad_size=None if buckets is None else buckets[i])
         sg = None
         if with_sgbm:
             sg = baselines.sgbm(s["left"], s["right"],
@@ -183,6 +194,8 @@ def evaluate_source(variables, config, source, *, name: str, num_steps: Optional
     report = {"num_pairs": n, "num_steps": steps,
               "methods": {m: a.summary() for m, a in accs.items()},
               "per_pair": per_pair, "rescaled": bool(rescale),
+              "padded_sizes": (None if buckets is None
+                               else sorted({f"{h}x{w}" for h, w in buckets})),
               **({} if rescale else range_check.finish())}
     if unc is not None:
         report["uncertainty"] = unc.summary()
@@ -191,7 +204,8 @@ def evaluate_source(variables, config, source, *, name: str, num_steps: Optional
         s = source[0]
         rt = {}
         # the program the scoring ran (every step count shares it; the guided map with it)
-        kw = dict(config=config, with_guided="guided" in accs)
+        kw = dict(config=config, with_guided="guided" in accs,
+                  pad_size=None if buckets is None else buckets[0])
         for k in runtime_steps:
             inference.predict(variables, s["left"], s["right"], num_steps=k, **kw)
             t = time.perf_counter()
@@ -227,6 +241,16 @@ def _gt_max(sample: dict) -> float:
         return 0.0
     v = sample["valid"].astype(bool) & np.isfinite(sample["disp"])
     return float(sample["disp"][v].max()) if v.any() else 0.0
+
+
+def _input_size(sample: dict, rescale: bool, max_disp: float) -> tuple[int, int]:
+    """(h, w) of the pair as the network gets it: downscaled by the protocol's factor when
+    `rescale` (the rounding of `predict_rescaled`)."""
+    H, W = sample["left"].shape[:2]
+    scale = protocol_scale(_gt_max(sample), max_disp) if rescale else 1.0
+    if scale >= 1.0:
+        return H, W
+    return max(1, int(round(H * scale))), max(1, int(round(W * scale)))
 
 
 def predict_rescaled(variables, left: np.ndarray, right: np.ndarray, scale: float,
@@ -310,7 +334,9 @@ def format_real(name: str, report: dict) -> str:
     rate (> 3 px and > 5 % of the true disparity), on every dataset alike."""
     methods = list(report["methods"])
     lines = [f"### {name}: {report['num_pairs']} pairs, {report['num_steps']} steps, means "
-             "over pairs (all pixels with ground truth; noc where a mask exists)", "",
+             "over pairs (all pixels with ground truth; noc where a mask exists)"
+             + (f"; padded to the shared sizes {', '.join(report['padded_sizes'])}"
+                if report.get("padded_sizes") else ""), "",
              "| dataset | pairs | method | EPE | bad-2 (%) | bad-3 (%) | D1 (%) | noc EPE "
              "| noc bad-3 (%) | noc D1 (%) | beats SGBM |", "|" + "---|" * 11]
     for g, summ in real_summary(report).items():
