@@ -44,6 +44,30 @@ def test_trainable_refinement_holds_the_stereo_part_exactly(refinement, attentio
             assert m == 0.0, name
 
 
+def test_the_initialisers_level_draws_the_default_levels_values_bit_for_bit():
+    """runtime.xla_flags.INITIALISER_OPTIONS (LLVM -O2: a third of the small config's state
+    initialiser compile) against XLA's default -O3, on a program of the initialisers the
+    network's modules use (truncated normal through erf_inv, normal, uniform variance
+    scaling; `benchmarks/compile_effort.py` compares the whole state, max diff 0). Both are
+    compiled here explicitly: the suite itself compiles with most optimisations off."""
+    from stereodiff_jax.runtime import xla_flags
+
+    inits = [jax.nn.initializers.lecun_normal(), jax.nn.initializers.normal(0.02),
+             jax.nn.initializers.variance_scaling(1.0, "fan_avg", "uniform")]
+    shapes = [(3, 3, 16, 32), (3, 3, 3, 52, 16)]
+
+    def draw(key):
+        keys = jax.random.split(key, len(inits) * len(shapes))
+        return [f(keys[i * len(shapes) + j], s) for i, f in enumerate(inits)
+                for j, s in enumerate(shapes)]
+
+    lowered = jax.jit(draw).lower(jax.random.PRNGKey(3))
+    default = lowered.compile(compiler_options={"xla_backend_optimization_level": 3})
+    cheap = lowered.compile(compiler_options=xla_flags.INITIALISER_OPTIONS)
+    for x, y in zip(default(jax.random.PRNGKey(3)), cheap(jax.random.PRNGKey(3))):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
 def test_init_from_starts_the_ema_at_the_loaded_weights(random_smoke_batch, lean_smoke):
     """train.init_from with an EMA: after a refinement-only step the EMA's stereo part is the
     loaded stereo part (up to rounding; an EMA left at the random initialisation mixed 10 % of it in

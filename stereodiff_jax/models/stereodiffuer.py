@@ -36,6 +36,7 @@ from stereodiff_jax.models.regression import (
 )
 from stereodiff_jax.models.sap import SAP
 from stereodiff_jax.models.unet import ConditionalUNet
+from stereodiff_jax.runtime import xla_flags
 
 NUM_SCALES = 3
 SIZE_MULTIPLE = 64
@@ -360,9 +361,10 @@ def init_model_variables(cfg: ModelConfig, key: jax.Array, height: int, width: i
     left, right = _init_inputs(cfg, height, width, batch)
     # lazy_init traces the forward pass on shapes only and keeps just the initialisers: the
     # same values as `init` (same random streams), a quarter of its compile (smoke config:
-    # 3.6 s against 12.4 s). Compiled, because the initialisers op by op take tens of seconds.
-    init = jax.jit(lambda k: model.lazy_init(k, left, right, method=StereoDiffuer.init_all))
-    return flax.core.unfreeze(init(key))
+    # 3.6 s against 12.4 s). Compiled, because the initialisers op by op take tens of seconds,
+    # at the initialisers' optimisation level (runtime.xla_flags.INITIALISER_OPTIONS).
+    init = lambda k: model.lazy_init(k, left, right, method=StereoDiffuer.init_all)  # noqa: E731
+    return flax.core.unfreeze(xla_flags.run_initialiser(init, key))
 
 
 def abstract_variables(cfg: ModelConfig, height: int = 256, width: int = 512, batch: int = 1):

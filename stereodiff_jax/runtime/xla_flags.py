@@ -54,3 +54,33 @@ def _backend_exists() -> bool:
         return bool(xla_bridge.backends_are_initialized())
     except Exception:  # a private API: never fail an import over a warning
         return False
+
+
+# Programs that initialise variables (a run's training state, a model's variables) run once
+# and are mostly random-number code. At XLA:CPU's default backend optimisation level (3:
+# LLVM -O3) the small config's state initialiser took 67.6 s to compile and 24.4 s at level
+# 2, with the same state bit for bit and a run of 0.06 s either way; the training step and
+# `predict` gain nothing from level 2 and run slower (benchmarks/compile_effort.py,
+# docs/performance.md "Compilation"). Only the initialisers use it, and only on CPU.
+INITIALISER_OPTIONS = {"xla_backend_optimization_level": 2}
+
+
+def run_initialiser(fn, key):
+    """`jax.jit(fn)(key)`, compiled with `INITIALISER_OPTIONS` on the CPU backend; inside a
+    trace (`jax.eval_shape`, an outer jit) it is traced inline as before."""
+    import jax
+
+    jitted = jax.jit(fn)
+    if isinstance(key, jax.core.Tracer):
+        return jitted(key)
+    return compile_initialiser(jitted.lower(key))(key)
+
+
+def compile_initialiser(lowered):
+    """`lowered.compile()` with `INITIALISER_OPTIONS` when the default backend is CPU (and
+    `jax_disable_most_optimizations`, which the tests set, does not ask for less)."""
+    import jax
+
+    if jax.default_backend() != "cpu" or jax.config.read("jax_disable_most_optimizations"):
+        return lowered.compile()
+    return lowered.compile(compiler_options=INITIALISER_OPTIONS)

@@ -46,6 +46,7 @@ from stereodiff_jax.train.checkpoint import (
 )
 from stereodiff_jax.data import datasets, pipeline
 from stereodiff_jax.data.synthetic import SyntheticStereo, Variety
+from stereodiff_jax.runtime import xla_flags
 
 
 class TrainingDiverged(RuntimeError):
@@ -279,7 +280,7 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, progress: bool = T
             print(f"resuming from {ckpt.directory}/{start}", flush=True)
     else:
         start = 0
-        state = jax.device_put(initialiser.compile()(init_key), repl)
+        state = jax.device_put(xla_flags.compile_initialiser(initialiser)(init_key), repl)
         if loop.init_from:
             fresh = loop.init_fresh
             variables, saved = restore_variables(loop.init_from)

@@ -22,6 +22,7 @@ import optax
 from flax.training import train_state
 
 from stereodiff_jax.diffusion import schedule as sched_lib
+from stereodiff_jax.runtime import xla_flags
 # StepSettings is defined with the other typed settings in config.py (read from here too).
 from stereodiff_jax.config import OptimizerSettings, StepSettings, parse_run
 from stereodiff_jax.train.losses import stereodiffuer_loss, training_valid_mask
@@ -96,14 +97,17 @@ def create_train_state(run, key: jax.Array) -> TrainState:
 
     One compiled program: built op by op, the optimiser's zeros and the EMA's copies would
     each compile a small program per parameter shape (about 100 for the smoke config: a
-    6-step run compiled 198 programs before, 93 after)."""
-    return jax.jit(_state_builder(run))(key)
+    6-step run compiled 198 programs before, 93 after), at the initialisers' optimisation
+    level on CPU (`runtime.xla_flags.INITIALISER_OPTIONS`: the same state, a third of the
+    compile)."""
+    return xla_flags.run_initialiser(_state_builder(run), key)
 
 
 def lower_train_state(run, key: jax.Array) -> jax.stages.Lowered:
     """`create_train_state`'s program, traced once: `.out_info` is the state's abstract value
     (shapes and dtypes, what a restore needs) and `.compile()(key)` the state itself, so a
-    run that may resume or start fresh traces the network's initialiser only once."""
+    run that may resume or start fresh traces the network's initialiser only once (compile
+    it with `runtime.xla_flags.compile_initialiser`)."""
     return jax.jit(_state_builder(run)).lower(key)
 
 
