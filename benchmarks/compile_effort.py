@@ -16,7 +16,6 @@ difference of any output from level 3's (0: bit for bit the same).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
 import sys
@@ -63,13 +62,10 @@ def main(argv=None):
     config = load_config(args.config)
     run = parse_run(config)
     key = jax.random.PRNGKey(0)
-    h, w = run.loop.crop_size
-    B = run.loop.batch_size
+    from _common import random_train_batch
+
     rng = np.random.default_rng(0)
-    batch = {"left": rng.integers(0, 256, (B, h, w, 3)).astype(np.uint8),
-             "right": rng.integers(0, 256, (B, h, w, 3)).astype(np.uint8),
-             "disp": rng.uniform(1, 0.8 * config.model.max_disp, (B, h, w)).astype(np.float32),
-             "valid": np.ones((B, h, w), bool)}
+    batch = random_train_batch(run, 0.8 * config.model.max_disp, rng)
     state0 = step_lib.create_train_state(run, key)
     ph, pw = (int(v) for v in args.predict_hw.split(","))
     variables = {"params": state0.params, "batch_stats": state0.batch_stats}
@@ -132,11 +128,9 @@ def main(argv=None):
     md = "\n".join(lines) + "\n"
     print(md)
     if args.out:
-        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-        with open(args.out + ".json", "w") as f:
-            json.dump(report, f, indent=1)
-        with open(args.out + ".md", "w") as f:
-            f.write(md)
+        from _common import write_outputs
+
+        write_outputs(args.out, report, md)
     return report
 
 

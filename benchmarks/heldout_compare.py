@@ -17,7 +17,6 @@ Writes OUT.json (the per-pair records) and OUT.md.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -122,12 +121,10 @@ def main(argv=None):
         tables[name] = pair_table(records, models)
     seconds = time.perf_counter() - t0
     md = format_md(tables, models, args, seconds)
-    os.makedirs(os.path.dirname(os.path.abspath(args.out)) or ".", exist_ok=True)
-    with open(args.out + ".json", "w") as f:
-        json.dump({"weights": models, "steps": args.steps, "pairs": args.pairs,
-                   "seconds": seconds, "records": raw}, f, indent=1)
-    with open(args.out + ".md", "w") as f:
-        f.write(md)
+    from _common import write_outputs
+
+    write_outputs(args.out, {"weights": models, "steps": args.steps, "pairs": args.pairs,
+                             "seconds": seconds, "records": raw}, md)
     print(md)
 
 

@@ -29,7 +29,6 @@ Writes OUT.json and OUT.md.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -233,12 +232,10 @@ def main(argv=None):
               f"SGBM {r['regions']['sgbm']['all']['epe']:.3f}", flush=True)
     seconds = time.perf_counter() - t0
     md = format_md(results, args, seconds)
-    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-    with open(args.out + ".json", "w") as f:
-        json.dump({"checkpoint": args.checkpoint, "steps": args.steps, "seconds": seconds,
-                   "pairs": results}, f, indent=1)
-    with open(args.out + ".md", "w") as f:
-        f.write(md)
+    from _common import write_outputs
+
+    write_outputs(args.out, {"checkpoint": args.checkpoint, "steps": args.steps,
+                             "seconds": seconds, "pairs": results}, md)
     print(md)
 
 

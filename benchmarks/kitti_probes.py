@@ -24,7 +24,6 @@ Writes OUT.json and OUT.md.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -205,12 +204,10 @@ def main(argv=None):
         print(f"{r['id']}: done", flush=True)
     seconds = time.perf_counter() - t0
     md = format_md(results, args, seconds)
-    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-    with open(args.out + ".json", "w") as f:
-        json.dump({"weights": args.weights, "steps": args.steps, "seconds": seconds,
-                   "pairs": results}, f, indent=1)
-    with open(args.out + ".md", "w") as f:
-        f.write(md)
+    from _common import write_outputs
+
+    write_outputs(args.out, {"weights": args.weights, "steps": args.steps, "seconds": seconds,
+                             "pairs": results}, md)
     print(md)
 
 

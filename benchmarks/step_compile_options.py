@@ -22,7 +22,6 @@ def main():
 
     import jax
     import jax.numpy as jnp
-    import numpy as np
 
     from stereodiff_jax.config import load_config, parse_run
     from stereodiff_jax.train import step as step_lib
@@ -30,13 +29,9 @@ def main():
     config = load_config("configs/small_natural.py")
     run = parse_run(config)
     key = jax.random.PRNGKey(0)
-    h, w = run.loop.crop_size
-    B = run.loop.batch_size
-    rng = np.random.default_rng(0)
-    batch = {"left": rng.integers(0, 256, (B, h, w, 3)).astype(np.uint8),
-             "right": rng.integers(0, 256, (B, h, w, 3)).astype(np.uint8),
-             "disp": rng.uniform(1, 50, (B, h, w)).astype(np.float32),
-             "valid": np.ones((B, h, w), bool)}
+    from _common import random_train_batch
+
+    batch = random_train_batch(run, 50)
     state = step_lib.create_train_state(run, key)
     lowered = step_lib.jit_train_step(run.step).lower(state, batch, key)
     for name, opts in OPTIONS:

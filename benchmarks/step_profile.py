@@ -186,7 +186,7 @@ def main(argv=None):
 
     with tempfile.TemporaryDirectory(prefix="step_profile_") as trace_dir:  # 30+ MB of trace
         report["profile"] = profile(progs["base"], trace_dir)
-    lines = [f"# One training step, by module\n",
+    lines = ["# One training step, by module\n",
              f"`python benchmarks/step_profile.py --config {os.path.relpath(args.config, _REPO)}"
              + "".join(f" --variant {v}" for v in args.variant) + f" --rounds {args.rounds}` "
              f"({report['backend']}).\n",
@@ -209,11 +209,9 @@ def main(argv=None):
     md = "\n".join(lines) + "\n"
     print(md)
     if args.out:
-        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-        with open(args.out + ".json", "w") as f:
-            json.dump(report, f, indent=1)
-        with open(args.out + ".md", "w") as f:
-            f.write(md)
+        from _common import write_outputs
+
+        write_outputs(args.out, report, md)
 
 
 if __name__ == "__main__":

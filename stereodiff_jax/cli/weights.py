@@ -36,11 +36,12 @@ def main(argv=None):
     info = dict(kv.partition("=")[::2] for kv in args.info)
     if args.average:
         paths = [p for p in args.average.split(",") if p]
-        fr = None if args.fractions is None else [float(f) for f in args.fractions.split(",")]
         try:
+            fr = (None if args.fractions is None
+                  else [float(f) for f in args.fractions.split(",")])
             variables, config = average_weights(paths, fr)
-        except ValueError as e:
-            ap.error(str(e))
+        except ValueError as e:  # a fraction that is not a number, or refused folders
+            ap.error(f"--average {args.average} --fractions {args.fractions}: {e}")
         info.update(averaged=paths, fractions=fr or [1.0 / len(paths)] * len(paths))
         save_weights(variables, config, args.out, info)
         print(f"wrote {args.out} (mean of {', '.join(paths)})")

@@ -243,14 +243,18 @@ def _gt_max(sample: dict) -> float:
     return float(sample["disp"][v].max()) if v.any() else 0.0
 
 
+def _scaled_size(height: int, width: int, scale: float) -> tuple[int, int]:
+    """(h, w) that `predict_rescaled` predicts a height x width pair at."""
+    if scale >= 1.0:
+        return int(height), int(width)
+    return max(1, int(round(height * scale))), max(1, int(round(width * scale)))
+
+
 def _input_size(sample: dict, rescale: bool, max_disp: float) -> tuple[int, int]:
     """(h, w) of the pair as the network gets it: downscaled by the protocol's factor when
-    `rescale` (the rounding of `predict_rescaled`)."""
+    `rescale`."""
     H, W = sample["left"].shape[:2]
-    scale = protocol_scale(_gt_max(sample), max_disp) if rescale else 1.0
-    if scale >= 1.0:
-        return H, W
-    return max(1, int(round(H * scale))), max(1, int(round(W * scale)))
+    return _scaled_size(H, W, protocol_scale(_gt_max(sample), max_disp) if rescale else 1.0)
 
 
 def predict_rescaled(variables, left: np.ndarray, right: np.ndarray, scale: float,
@@ -263,7 +267,7 @@ def predict_rescaled(variables, left: np.ndarray, right: np.ndarray, scale: floa
     import cv2
 
     H, W = left.shape[:2]
-    w, h = max(1, int(round(W * scale))), max(1, int(round(H * scale)))
+    h, w = _scaled_size(H, W, scale)
     small = [cv2.resize(np.ascontiguousarray(x), (w, h), interpolation=cv2.INTER_AREA)
              for x in (left, right)]
     pred = inference.predict(variables, small[0], small[1], **predict_kw)
