@@ -73,14 +73,14 @@ print(json.dumps({"median_s": sorted(times)[len(times) // 2], "xla_flags":
 
 
 def _run(tree: str, configure: bool, steps: int, cache: str, extra_env: dict = None,
-         config: str = "small") -> dict:
+         config: str = "small", prefix: tuple = ()) -> dict:
     env = {k: v for k, v in os.environ.items()
            if k not in ("XLA_FLAGS", "STEREODIFF_XLA_DEFAULTS", "STEREODIFF_MALLOC_DEFAULTS")}
     env.update(extra_env or {})
     env["PYTHONPATH"] = tree
     if cache:  # every variant runs the same program: compiled once, then loaded
         env["JAX_COMPILATION_CACHE_DIR"] = cache
-    out = subprocess.run([sys.executable, "-c", _WORKER, "1" if configure else "0", str(steps),
+    out = subprocess.run([*prefix, sys.executable, "-c", _WORKER, "1" if configure else "0", str(steps),
                           config],
                          cwd=tree, env=env, capture_output=True, text=True, timeout=1800)
     if out.returncode != 0:
@@ -99,6 +99,10 @@ def main(argv=None) -> dict:
     ap.add_argument("--env", action="append", default=[], metavar="NAME:K=V[,K=V]",
                     help="one more variant: this tree, configured, with these environment "
                          "variables (e.g. omp1:OMP_NUM_THREADS=1); repeatable")
+    ap.add_argument("--prefix", action="append", default=[], metavar="NAME:COMMAND",
+                    help="one more variant: this tree, configured, the worker started under "
+                         "this command (e.g. 'noaslr:setarch x86_64 -R', no address-space "
+                         "randomisation); repeatable")
     ap.add_argument("--no_bare", action="store_true", help="leave out the bare variant")
     ap.add_argument("--compilation_cache", default="",
                     help="a persistent compilation cache for the workers: the training step "
@@ -106,10 +110,17 @@ def main(argv=None) -> dict:
                          "every variant), so more rounds fit in the same time")
     args = ap.parse_args(argv)
     variants = {"configured": (_REPO, True, {})}
+    prefixes = {}
     if not args.no_bare:
         variants["bare"] = (_REPO, False, {})
     if args.old_tree:
         variants["old"] = (os.path.abspath(args.old_tree), False, {})
+    for spec in args.prefix:
+        name, _, command = spec.partition(":")
+        if not name or not command.split() or name in variants:
+            raise SystemExit(f"--prefix {spec!r}: want a new NAME:COMMAND")
+        variants[name] = (_REPO, True, {})
+        prefixes[name] = tuple(command.split())
     for spec in args.env:
         name, _, pairs = spec.partition(":")
         if not name or not pairs or name in variants:
@@ -124,7 +135,8 @@ def main(argv=None) -> dict:
         # the order rotates, so each variant takes each place in a round equally often
         for name in names[r % len(names):] + names[: r % len(names)]:
             tree, configure, env = variants[name]
-            res = _run(tree, configure, args.steps, args.compilation_cache, env, args.config)
+            res = _run(tree, configure, args.steps, args.compilation_cache, env, args.config,
+                       prefixes.get(name, ()))
             times[name].append(res["median_s"])
             faults[name].append(res["minor_faults_per_step"])
             flags[name] = res["xla_flags"]
@@ -138,6 +150,7 @@ def main(argv=None) -> dict:
               "ratio_to_configured": {k: med[k] / med["configured"] for k in med},
               "rounds": args.rounds, "steps": args.steps, "old_tree": args.old_tree,
               "config": args.config, "env": {k: v[2] for k, v in variants.items()},
+              "prefix": {k: " ".join(v) for k, v in prefixes.items()},
               "compilation_cache": bool(args.compilation_cache)}
     for k in med:
         print(f"{k:10s} median {med[k]:.3f} s/step, {med[k] / med['configured']:.3f}x configured"

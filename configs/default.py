@@ -77,6 +77,9 @@ def get_config() -> ml_collections.ConfigDict:
     d.clip_y0 = True  # clip y0_hat to [-1, 1] at inference, noise recomputed from it
     d.train_refine_scales = (0, 1, 2)  # scales whose D_ini is refined in training (0=coarsest)
     d.train_noised = "target"  # paper: y^[j] noises y0; "initial" (ours), see train/step.py
+    # (h, w) px: the U-Net trains on a random window of each crop, the stereo part on the
+    # whole crop (ours; () = the whole crop, the paper's)
+    d.train_refine_window = ()
     d.eval_seed = 0  # fixed PRNG seed of the start noise at evaluation
 
     t = c.train = ml_collections.ConfigDict()

@@ -176,6 +176,28 @@ TRAINABLE = ("all", "refinement")
 LR_SCHEDULES = ("piecewise", "cosine")
 
 
+def _refine_window(config: ml_collections.ConfigDict) -> tuple:
+    """diffusion.train_refine_window checked against the crop, the refinement stride and
+    the U-Net's depth: () for the whole crop, else (h, w) in pixels."""
+    window = tuple(int(v) for v in config.diffusion.get("train_refine_window", ()) or ())
+    if not window:
+        return ()
+    name = f"diffusion.train_refine_window {window}"
+    crop = tuple(int(v) for v in config.train.crop_size)
+    if len(window) != 2 or min(window) <= 0:
+        raise ValueError(f"{name} must be () or two positive sizes (h, w)")
+    if window[0] > crop[0] or window[1] > crop[1]:
+        raise ValueError(f"{name} is larger than train.crop_size {crop}")
+    if str(config.model.get("refinement", "diffusion")) != "diffusion":
+        raise ValueError(f"{name} needs model.refinement = 'diffusion'")
+    r = int(config.model.get("refine_stride", 1))
+    multiple = r * 2 ** (len(tuple(config.model.unet_mults)) - 1)
+    if window[0] % multiple or window[1] % multiple:
+        raise ValueError(f"{name} must be a multiple of {multiple} (model.refine_stride {r} "
+                         f"times the U-Net's downsampling)")
+    return window if window != crop else ()
+
+
 @dataclasses.dataclass(frozen=True)
 class StepSettings:
     """The static part of a training step (hashable)."""
@@ -192,6 +214,7 @@ class StepSettings:
     start: str = "noise"
     clip_y0: bool = True
     trainable: str = "all"
+    refine_window: tuple = ()  # (h, w) px: the U-Net trains on a random window of the crop
 
     @classmethod
     def from_config(cls, config: ml_collections.ConfigDict) -> "StepSettings":
@@ -225,6 +248,7 @@ class StepSettings:
         trainable = str(t.get("trainable", "all"))
         if trainable not in TRAINABLE:
             raise ValueError(f"train.trainable must be one of {TRAINABLE}, got {trainable!r}")
+        window = _refine_window(config)
         return cls(model=model_config(config),
                    num_timesteps=int(config.diffusion.num_timesteps),
                    cosine_s=float(config.diffusion.cosine_s),
@@ -234,7 +258,7 @@ class StepSettings:
                    refine_loss=str(t.get("refine_loss", "mse")),
                    ema_decay=decay,
                    noised=noised, start=str(d.start), clip_y0=bool(d.clip_y0),
-                   trainable=trainable)
+                   trainable=trainable, refine_window=window)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -206,6 +206,7 @@ def _size(n: int) -> str:
 
 
 _compiled: dict = {}
+_needs: dict = {}  # bytes XLA estimates each compiled program needs (None: no estimate)
 
 
 def _compiled_predict(variables, lp, rp, key, table, settings: SamplerSettings, size: tuple,
@@ -219,9 +220,12 @@ def _compiled_predict(variables, lp, rp, key, table, settings: SamplerSettings, 
                                           with_guided=with_guided).compile()
     exe = _compiled[k]
     if memory_budget is not None:
-        m = exe.memory_analysis()
-        need = None if m is None else int(m.temp_size_in_bytes + m.argument_size_in_bytes
-                                          + m.output_size_in_bytes)
+        if k not in _needs:  # about 0.1 s a call on the CPU: asked once per program
+            m = exe.memory_analysis()
+            _needs[k] = None if m is None else int(m.temp_size_in_bytes
+                                                   + m.argument_size_in_bytes
+                                                   + m.output_size_in_bytes)
+        need = _needs[k]
         if need is not None and need > memory_budget:
             h, w = size
             raise InputTooLargeError(
@@ -242,7 +246,7 @@ def padded_size(height: int, width: int) -> tuple[int, int]:
 
 
 def shape_buckets(sizes, *, compile_cost_px: float = 750_000, max_growth: float = 1.5,
-                  max_search: int = 14) -> dict:
+                  max_search: int = 14, shared=()) -> dict:
     """{padded (H, W): (H, W) to pad it to}: which of the padded sizes in `sizes` (one entry
     per pair, repeats counted) share a compiled program, the smaller padded up to a larger.
 
@@ -253,7 +257,8 @@ def shape_buckets(sizes, *, compile_cost_px: float = 750_000, max_growth: float 
     total cost (compiles + the pixels predicted) is chosen, every size going to the
     smallest bucket that holds it and grows its area at most `max_growth` times (so no pair
     is mostly padding). Exhaustive up to `max_search` distinct sizes; beyond that every
-    size keeps its own program.
+    size keeps its own program. `shared`: padded sizes whose programs another set compiles
+    anyway, buckets at no compile cost.
     """
     counts: dict = {}
     for hw in sizes:
@@ -261,18 +266,20 @@ def shape_buckets(sizes, *, compile_cost_px: float = 750_000, max_growth: float 
         counts[hw] = counts.get(hw, 0) + 1
     distinct = sorted(counts)
     identity = {hw: hw for hw in distinct}
-    if len(distinct) <= 1 or len(distinct) > max_search:
+    free = {(int(h), int(w)) for h, w in shared}
+    if len(distinct) > max_search or (len(distinct) <= 1 and not free):
         return identity
 
     def area(hw):
         return hw[0] * hw[1]
 
-    fits = {s: [b for b in distinct if b[0] >= s[0] and b[1] >= s[1]
+    fits = {s: [b for b in set(distinct) | free if b[0] >= s[0] and b[1] >= s[1]
                 and area(b) <= max_growth * area(s)] for s in distinct}
     best_cost, best = None, identity
-    for mask in range(1, 2 ** len(distinct)):
+    for mask in range(2 ** len(distinct)):
         chosen = {b for i, b in enumerate(distinct) if mask >> i & 1}
-        cost, assign = compile_cost_px * len(chosen), {}
+        cost, assign = compile_cost_px * len(chosen - free), {}
+        chosen |= free
         for s in distinct:
             options = [b for b in fits[s] if b in chosen]
             if not options:

@@ -129,5 +129,14 @@ def test_shape_buckets_minimise_compiles_plus_pixels_within_the_growth_cap():
                    (256, 320): (320, 384)}
     for s, t in got.items():
         assert t[0] >= s[0] and t[1] >= s[1] and t[0] * t[1] <= 1.5 * s[0] * s[1]
+    # a size another set compiles anyway costs no compile: Motorcycle (512 x 768 padded)
+    # joins the real set's 512 x 960 (1.25x its area), but not when that grows it too much
+    moto, shared = (512, 768), sorted(set(got.values()))
+    assert shape_buckets([moto], shared=shared) == {moto: (512, 960)}
+    assert shape_buckets([moto]) == {moto: moto}
+    assert shape_buckets([moto], shared=shared, max_growth=1.2) == {moto: moto}
+    # a shared size wins over a merge that costs a compile: a and b each take the free b
+    assert shape_buckets([a, a, b], compile_cost_px=10_000, max_growth=2.0,
+                         shared=[b]) == {a: b, b: b}
     many = [(64, 64 * k) for k in range(1, 17)]  # beyond the exhaustive search: unchanged
     assert shape_buckets(many) == {s: s for s in many}

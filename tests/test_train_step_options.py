@@ -236,3 +236,40 @@ def test_train_noised_chooses_what_the_forward_process_noises(noised, random_smo
     with pytest.raises(ValueError, match="train_noised"):
         step_lib.StepSettings.from_config(c)
 
+
+
+def test_refine_windows_cut_the_same_place_from_every_map_and_score_on_it(random_smoke_batch,
+                                                                          monkeypatch,
+                                                                          lean_smoke):
+    # the windows themselves, against NumPy slicing: two rows of two examples, offsets at the
+    # refinement's resolution, cut at twice it
+    x = jnp.arange(2 * 2 * 8 * 6 * 3, dtype=jnp.float32).reshape(4, 8, 6, 3)
+    offsets = jnp.asarray([[1, 0], [0, 2]])
+    got = np.asarray(step_lib._take_windows(x, offsets=offsets, size=(4, 2), stride=2, rows=2,
+                                            scale=2))
+    xs = np.asarray(x)
+    want = np.stack([xs[i][2 * o[0]:2 * o[0] + 4, 2 * o[1]:2 * o[1] + 2]
+                     for i, o in zip(range(4), [(1, 0), (0, 2)] * 2)])
+    np.testing.assert_array_equal(got, want)
+    o = np.asarray(step_lib._window_offsets(jax.random.PRNGKey(3), 500, (16, 64), (4, 8)))
+    assert o.min() == 0 and o[:, 0].max() == 12 and o[:, 1].max() == 56
+    # in the step: with the noise removed, the U-Net the identity and the target noised, the
+    # refined window is the ground truth's window exactly only if the target, the condition
+    # and the scored ground truth are cut at the same place
+    c = lean_smoke()
+    c.diffusion.train_noised = "target"
+    c.diffusion.train_refine_scales = (2,)
+    c.train.crop_size = (64, 64)
+    c.diffusion.train_refine_window = (32, 48)
+    settings = step_lib.StepSettings.from_config(c)
+    assert settings.refine_window == (32, 48)
+    ref, init = _refined_epe_of_what_is_noised(c, settings, random_smoke_batch(batch=2),
+                                               monkeypatch)
+    assert ref < 1e-3 and init > 1.0
+    c.diffusion.train_refine_window = (64, 64)  # the whole crop is no window
+    assert step_lib.StepSettings.from_config(c).refine_window == ()
+    for bad, match in [((96, 32), "larger than train.crop_size"), ((31, 32), "multiple of"),
+                       ((32,), "two positive sizes")]:
+        c.diffusion.train_refine_window = bad
+        with pytest.raises(ValueError, match=match):
+            step_lib.StepSettings.from_config(c)

@@ -8,7 +8,8 @@
    the same size, so they share one compiled program), on the bundled
    real Middlebury 2014 Motorcycle pair and, when ../shared/data/real exists, on the real
    evaluation set (rescaling protocol, means over pairs; its pairs padded to 4 shared sizes,
-   `inference.shape_buckets`, so 4 programs compile instead of 7), next to OpenCV SGBM.
+   `inference.shape_buckets`, so 4 programs compile instead of 7, and Motorcycle padded to
+   one of them, 512 x 960), next to OpenCV SGBM.
 3. Writes runs/demo/report.md, runs/demo/report.json (dataset -> initial / refined / sgbm /
    guided, the refinement's guided-upsampling cue alone with model.cond_dini_guided ->
    metric names of `metrics.disparity_errors`, pooled over all valid pixels; the
@@ -79,6 +80,15 @@ def main(argv=None) -> dict:
         section_s[name] = time.perf_counter() - t
         return out
 
+    from stereodiff_jax.evaluation.heldout import REAL_ROOT
+
+    real = None
+    shared = []  # the real set's padded sizes, which Motorcycle may share
+    if os.path.isdir(REAL_ROOT) and not args.no_real:  # the real evaluation set, when present
+        from stereodiff_jax.data.datasets import RealPairs
+
+        real = RealPairs(REAL_ROOT)
+        shared = evaluation.bucket_sizes(real, True, float(config.model.max_disp))
     reports = {
         "synthetic_heldout": timed("synthetic_heldout", lambda: evaluation.evaluate_source(
             variables, config, held_out, name="synthetic", num_steps=args.steps, out_dir=figs,
@@ -88,17 +98,16 @@ def main(argv=None) -> dict:
             variables, config, PlanesStereo(size=4, height=hw[0], width=hw[1],
                                             max_disp=float(config.model.max_disp)),
             name="planes", num_steps=args.steps, out_dir=figs, num_figures=1)),
+        # padded up to one of the real set's sizes when one holds it (512 x 960): one
+        # program fewer to compile
         "middlebury_motorcycle": timed("middlebury_motorcycle", lambda: evaluation.evaluate_source(
             variables, config, BundledMiddlebury(), name="middlebury_motorcycle",
-            num_steps=args.steps, out_dir=figs, num_figures=1)),
+            num_steps=args.steps, out_dir=figs, num_figures=1, shape_buckets=bool(shared),
+            shared_sizes=shared)),
     }
-    from stereodiff_jax.evaluation.heldout import REAL_ROOT
-
-    if os.path.isdir(REAL_ROOT) and not args.no_real:  # the real evaluation set, when present
-        from stereodiff_jax.data.datasets import RealPairs
-
+    if real is not None:
         reports["real"] = timed("real", lambda: evaluation.evaluate_source(
-            variables, config, RealPairs(REAL_ROOT), name="real", num_steps=args.steps,
+            variables, config, real, name="real", num_steps=args.steps,
             out_dir=figs, num_figures=2, rescale=True, shape_buckets=True))
     steps_cmp = {}  # the sampler matters: 1 vs 4 reverse steps on the same pairs
     t = time.perf_counter()

@@ -107,7 +107,7 @@ def evaluate_source(variables, config, source, *, name: str, num_steps: Optional
                     runtime_steps: Sequence[int] = (), key=None,
                     pad_fill: Optional[str] = None, progress: bool = False,
                     uncertainty_samples: int = 0, rescale: bool = False,
-                    shape_buckets: bool = False) -> dict:
+                    shape_buckets: bool = False, shared_sizes: Sequence = ()) -> dict:
     """Scores `source` and returns {"methods": {method: summary}, "per_pair", "runtime_s",
     "num_pairs", "gt_beyond_max_disp_fraction", "ndisp_above_max_disp"}.
 
@@ -127,6 +127,8 @@ def evaluate_source(variables, config, source, *, name: str, num_steps: Optional
       (`inference.shape_buckets`), so fewer programs are compiled: for sets like the real
       one, where most pairs have a padded size of their own (the maps move a little with
       the wider pad, so the option is off by default; the report says which it was).
+    shared_sizes: with `shape_buckets`, padded sizes another set compiles anyway (its
+      `bucket_sizes`), which this set's pairs may be padded up to at no compile cost.
     "per_pair": one `_pair_record` per pair with ground truth (EPE, bad-2, bad-3 on all and
     noc pixels per method); `real_summary` turns it into means over pairs and SGBM wins.
     """
@@ -155,8 +157,8 @@ def evaluate_source(variables, config, source, *, name: str, num_steps: Optional
         unc = UncertaintyAccumulator()
     buckets = None
     if shape_buckets and n:
-        sizes = [inference.padded_size(*_input_size(source[i], rescale, D)) for i in range(n)]
-        table = inference.shape_buckets(sizes)
+        sizes = padded_sizes(source, rescale, D, n)
+        table = inference.shape_buckets(sizes, shared=shared_sizes)
         buckets = [table[hw] for hw in sizes]
     pairs = range(n)
     if progress:
@@ -248,6 +250,20 @@ def _scaled_size(height: int, width: int, scale: float) -> tuple[int, int]:
     if scale >= 1.0:
         return int(height), int(width)
     return max(1, int(round(height * scale))), max(1, int(round(width * scale)))
+
+
+def padded_sizes(source, rescale: bool, max_disp: float, n: Optional[int] = None) -> list:
+    """The padded (H, W) of the first `n` pairs of `source` (all when None) as `predict`
+    gets them (downscaled first when `rescale`)."""
+    n = len(source) if n is None else n
+    return [inference.padded_size(*_input_size(source[i], rescale, max_disp))
+            for i in range(n)]
+
+
+def bucket_sizes(source, rescale: bool, max_disp: float) -> list:
+    """The padded sizes `evaluate_source(..., shape_buckets=True)` compiles for `source`."""
+    return sorted(set(inference.shape_buckets(padded_sizes(source, rescale,
+                                                           max_disp)).values()))
 
 
 def _input_size(sample: dict, rescale: bool, max_disp: float) -> tuple[int, int]:

@@ -54,6 +54,8 @@ def stereodiffuer_loss(
     init_loss: str = "mse",
     refine_loss: str = "mse",
     update_weights: Optional[Sequence[float]] = None,
+    ref_gt: Optional[jax.Array] = None,
+    ref_valid: Optional[jax.Array] = None,
 ) -> tuple[jax.Array, dict]:
     """The weighted multi-scale MSE.
 
@@ -67,6 +69,8 @@ def stereodiffuer_loss(
         ("mse", the paper's, or "smooth_l1"; see `masked_loss`).
       update_weights: for refiners with several updates (ConvGRU): disp_ref is then
         [T, len(refine_scales), B, H, W] and each refined term is sum_t w_t loss(update t).
+      ref_gt, ref_valid: what the refined terms are scored on when the refinement saw a
+        window of the crop ([B, h, w]; `gt` / `valid` when None).
 
     Returns:
       (loss, {"init_k": mse, "ref_k": mse, ...}).
@@ -87,9 +91,11 @@ def stereodiffuer_loss(
     for k in range(K):
         terms[f"init_{k}"] = masked_loss(disp_init[k], gt, valid, init_loss)
         total = total + weights[k] * terms[f"init_{k}"]
+    ref_gt = gt if ref_gt is None else ref_gt
+    ref_valid = valid if ref_valid is None else ref_valid
     for row, k in enumerate(refine_scales):
         terms[f"ref_{k}"] = sum(
-            float(u) * masked_loss(disp_ref[t, row], gt, valid, refine_loss)
+            float(u) * masked_loss(disp_ref[t, row], ref_gt, ref_valid, refine_loss)
             for t, u in enumerate(update_weights))
         total = total + weights[k] * terms[f"ref_{k}"]
     return total, terms

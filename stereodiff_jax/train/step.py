@@ -213,6 +213,19 @@ def compute_loss(params, batch_stats, batch, key, settings: StepSettings, train:
     if r > 1:
         y0 = avg_pool(y0[..., None], r)[..., 0]
     cond = out.condition[jnp.asarray(ks)].reshape(kb, hr, wr, -1)
+    gt_ref, valid_ref = gt, valid  # what the refined terms are scored on
+    out_hw = (H, W)  # ... and their size
+    if settings.refine_window:
+        # Ours (diffusion.train_refine_window): the U-Net sees a random window of each
+        # example, the same window at every refined scale; the stereo part and its initial
+        # terms keep the whole crop. The U-Net is about 37 % of the small config's step.
+        offsets = _window_offsets(jax.random.fold_in(key, 1), B, (hr, wr),
+                                  tuple(v // r for v in settings.refine_window))
+        win = functools.partial(_take_windows, offsets=offsets, size=settings.refine_window,
+                                stride=r, rows=len(ks))
+        cond, y0 = win(cond, scale=1), win(y0, scale=1)
+        gt_ref, valid_ref = win(gt, scale=r, rows=1), win(valid, scale=r, rows=1)
+        out_hw = settings.refine_window
 
     schedule = sched_lib.cosine_schedule(settings.num_timesteps, settings.cosine_s)
     kj, ke = jax.random.split(key)
@@ -230,27 +243,57 @@ def compute_loss(params, batch_stats, batch, key, settings: StepSettings, train:
         y0_in = y0
     y_j = sched_lib.q_sample(schedule, y0_in, j, eps)
     y0_hat = model.apply(variables, y_j, j, cond, method=StereoDiffuer.denoise)
-    d_ref = denormalize_disparity(resize_map(y0_hat, H, W), cfg.max_disp).reshape(len(ks), B, H, W)
+    d_ref = denormalize_disparity(resize_map(y0_hat, *out_hw), cfg.max_disp).reshape(
+        (len(ks), B) + out_hw)
 
     loss, terms = stereodiffuer_loss(out.disp_init, d_ref, gt, valid, refine_scales=ks,
                                      weights=settings.loss_weights, init_loss=settings.init_loss,
-                                     refine_loss=settings.refine_loss)
+                                     refine_loss=settings.refine_loss, ref_gt=gt_ref,
+                                     ref_valid=valid_ref)
     return loss, (_metrics(loss, terms, out.disp_init, d_ref, gt, valid, ks,
-                           "epe_ref_teacher_forced"), new_stats)
+                           "epe_ref_teacher_forced", gt_ref, valid_ref), new_stats)
 
 
-def _metrics(loss, terms, disp_init, d_ref_finest_rows, gt, valid, ks, ref_name):
+def _window_offsets(key, batch: int, size: tuple, window: tuple) -> jax.Array:
+    """[batch, 2] uniform (row, column) offsets of a `window` inside `size` (same units)."""
+    hi = jnp.asarray([size[0] - window[0] + 1, size[1] - window[1] + 1], jnp.int32)
+    return jax.random.randint(key, (batch, 2), 0, hi, dtype=jnp.int32)
+
+
+def _take_windows(x, *, offsets, size, stride, rows, scale):
+    """The windows of `offsets` (at the refinement's resolution) cut from `x`
+    [rows * B, h, w, ...] (each of the `rows` blocks of B examples alike), at `scale`
+    times that resolution: [rows * B, size / stride * scale, ...]."""
+    b = offsets.shape[0]
+    wh, ww = size[0] // stride * scale, size[1] // stride * scale
+    xb = x.reshape((rows, b) + x.shape[1:])
+
+    def one(xi, o):
+        start = (o[0] * scale, o[1] * scale) + (0,) * (xi.ndim - 2)
+        return jax.lax.dynamic_slice(xi, start, (wh, ww) + xi.shape[2:])
+
+    out = jax.vmap(jax.vmap(one), in_axes=(0, None))(xb, offsets)
+    return out.reshape((rows * b,) + out.shape[2:])
+
+
+def _metrics(loss, terms, disp_init, d_ref_finest_rows, gt, valid, ks, ref_name,
+             gt_ref=None, valid_ref=None):
     """The logged metrics: the loss terms, the loss, the finest initial map's EPE, the
-    refined EPE of the finest scale when it is refined (`d_ref_finest_rows` [K', B, H, W]),
-    and the valid fraction."""
+    refined EPE of the finest scale when it is refined (`d_ref_finest_rows` [K', B, H, W],
+    scored on `gt_ref` / `valid_ref` when the refinement saw a window), and the valid
+    fraction."""
     finest = disp_init.shape[0] - 1
-    nvalid = jnp.maximum(jnp.sum(valid), 1)
-    epe = lambda d: jnp.sum(jnp.where(valid, jnp.abs(d - gt), 0)) / nvalid  # noqa: E731
+
+    def epe(d, g, v):
+        return jnp.sum(jnp.where(v, jnp.abs(d - g), 0)) / jnp.maximum(jnp.sum(v), 1)
+
     metrics = dict(terms)
     metrics["loss"] = loss
-    metrics["epe_init"] = epe(disp_init[finest])
+    metrics["epe_init"] = epe(disp_init[finest], gt, valid)
     if finest in ks:
-        metrics[ref_name] = epe(d_ref_finest_rows[ks.index(finest)])
+        metrics[ref_name] = epe(d_ref_finest_rows[ks.index(finest)],
+                                gt if gt_ref is None else gt_ref,
+                                valid if valid_ref is None else valid_ref)
     metrics["valid_fraction"] = jnp.mean(valid.astype(jnp.float32))
     return metrics
 
