@@ -9,6 +9,7 @@ import sys
 import tempfile
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from jax.sharding import Mesh, NamedSharding
@@ -423,3 +424,52 @@ def test_diffusion_fields_added_after_a_checkpoint_read_as_the_default_configs()
     current["diffusion"]["train_noised"] = "initial"
     assert config_differences(saved, current) == [
         f"diffusion.train_noised: checkpoint {d.train_noised!r} != config 'initial'"]
+
+
+def _toy_state():
+    """A train state over a two-array tree, with the smoke config's Adam and made-up moments."""
+    params = {"a": jnp.arange(3.0), "b": {"c": jnp.linspace(-1.0, 1.0, 4).reshape(2, 2)}}
+    tx = step_lib.make_optimizer(_config())
+    rng = np.random.default_rng(0)
+    moments = lambda: jax.tree_util.tree_map(  # noqa: E731
+        lambda x: jnp.asarray(rng.normal(size=x.shape), jnp.float32), params)
+    per_array = tx.init(params)
+    adam = per_array.inner_state[0]._replace(mu=moments(), nu=jax.tree_util.tree_map(
+        jnp.abs, moments()), count=jnp.asarray(7, jnp.int32))
+    per_array = per_array._replace(inner_state=(adam,) + tuple(per_array.inner_state[1:]))
+    state = step_lib.TrainState(step=jnp.asarray(7, jnp.int32), apply_fn=None, params=params,
+                                tx=tx, opt_state=step_lib.flat_optimizer_state(per_array, params),
+                                batch_stats={}, ema_params=None)
+    return state, per_array
+
+
+def test_adam_over_one_vector_is_adam_over_the_tree():
+    # the step's update (Adam on flat_params) against optax's over the tree, bit for bit
+    state, per_array = _toy_state()
+    grads = jax.tree_util.tree_map(lambda x: jnp.sin(3.0 * x) + 0.1, state.params)
+    tree_updates, tree_state = state.tx.update(grads, per_array, state.params)
+    flat_updates, flat_state = state.tx.update(step_lib.flat_params(grads), state.opt_state,
+                                               step_lib.flat_params(state.params))
+    np.testing.assert_array_equal(flat_updates, step_lib.flat_params(tree_updates))
+    for got, want in zip(jax.tree_util.tree_leaves(flat_state), jax.tree_util.tree_leaves(
+            step_lib.flat_optimizer_state(tree_state, state.params))):
+        np.testing.assert_array_equal(got, want)
+    assert state.opt_state.inner_state[0].mu.shape == (7,)  # 3 + 2 x 2, a's elements first
+    np.testing.assert_array_equal(state.opt_state.inner_state[0].mu[:3],
+                                  per_array.inner_state[0].mu["a"])
+
+
+def test_a_checkpoint_with_adam_per_array_resumes_with_the_same_moments(tmp_path):
+    # checkpoints written before Adam's state became one vector restore into today's state
+    state, per_array = _toy_state()
+    ck = Checkpointer(str(tmp_path), async_save=False)
+    ck.save(7, state.replace(opt_state=per_array), _config())
+    abstract = jax.eval_shape(lambda: state)
+    restored, _, step = ck.restore(abstract, _config())
+    ck.close()
+    assert step == 7
+    assert jax.tree_util.tree_structure(restored.opt_state) == jax.tree_util.tree_structure(
+        state.opt_state)
+    for got, want in zip(jax.tree_util.tree_leaves(restored.opt_state),
+                         jax.tree_util.tree_leaves(state.opt_state)):
+        np.testing.assert_array_equal(got, want)

@@ -12,6 +12,7 @@ section differs from the config it is loaded with.
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import re
@@ -213,10 +214,21 @@ class Checkpointer:
             items["data"] = ocp.args.JsonRestore()
         try:
             r = self.manager.restore(step, args=ocp.args.Composite(**items))
+            state = r.state
         except Exception as e:
-            raise self._unreadable(step, e) from e
+            # A run written before Adam's state became one vector keeps it per parameter
+            # array: read it that way and flatten it (the same numbers).
+            legacy = _per_array_adam(abstract_state)
+            if legacy is None:
+                raise self._unreadable(step, e) from e
+            try:
+                items["state"] = ocp.args.StandardRestore(legacy)
+                r = self.manager.restore(step, args=ocp.args.Composite(**items))
+                state = _flatten_adam(r.state, abstract_state)
+            except Exception:
+                raise self._unreadable(step, e) from e
         it = _iterator_state(r.data, f"{self.directory}/{step}") if with_data else None
-        return r.state, (it.encode() if isinstance(it, str) else it), step
+        return state, (it.encode() if isinstance(it, str) else it), step
 
     def wait(self) -> None:
         """Waits for the pending save; raises `CheckpointSaveError` when it failed."""
@@ -227,6 +239,40 @@ class Checkpointer:
 
     def close(self) -> None:
         self.manager.close()
+
+
+def _per_array_adam(abstract_state):
+    """The abstract train state with Adam's moments per parameter array, as checkpoints
+    before `step.flat_params` held them (with the flat state's sharding), or None for
+    anything that is not a train state."""
+    from stereodiff_jax.train import step as step_lib
+
+    if not isinstance(abstract_state, step_lib.TrainState):
+        return None
+    sharding = getattr(jax.tree_util.tree_leaves(abstract_state.opt_state)[0], "sharding", None)
+    per_array = jax.eval_shape(abstract_state.tx.init, abstract_state.params)
+    per_array = jax.tree_util.tree_map(
+        lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), per_array)
+    return abstract_state.replace(opt_state=per_array)
+
+
+def _flatten_adam(state, abstract_state):
+    """A restored state with per-array moments as the flat state `abstract_state` describes
+    (placed with its shardings); refuses one whose structure still differs."""
+    from stereodiff_jax.train import step as step_lib
+
+    want = jax.tree_util.tree_structure(abstract_state.opt_state)
+    shardings = jax.tree_util.tree_map(lambda x: getattr(x, "sharding", None),
+                                       abstract_state.opt_state)
+    flatten = functools.partial(step_lib.flat_optimizer_state, params=state.params)
+    if any(s is None for s in jax.tree_util.tree_leaves(shardings, is_leaf=lambda x: x is None)):
+        opt_state = jax.jit(flatten)(state.opt_state)
+    else:
+        opt_state = jax.jit(flatten, out_shardings=shardings)(state.opt_state)
+    if jax.tree_util.tree_structure(opt_state) != want:
+        raise ValueError(f"the optimiser state {jax.tree_util.tree_structure(opt_state)} does "
+                         f"not flatten to this run's {want}")
+    return state.replace(opt_state=opt_state)
 
 
 def _iterator_state(data: Optional[dict], where: str) -> Optional[str]:

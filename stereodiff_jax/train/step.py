@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import ml_collections
 import optax
 from flax.training import train_state
+from jax.flatten_util import ravel_pytree
 
 from stereodiff_jax.diffusion import schedule as sched_lib
 from stereodiff_jax.runtime import xla_flags
@@ -37,8 +38,30 @@ from stereodiff_jax.models.stereodiffuer import StereoDiffuer, init_model_variab
 
 
 class TrainState(train_state.TrainState):
+    """flax's TrainState with the batch statistics and the EMA, and Adam's state over one
+    vector: `opt_state` is `tx.init(flat_params(params))`, so its moments are two vectors
+    in the order of `params`' leaves (see `train_step`)."""
     batch_stats: Any = None
     ema_params: Any = None  # exponential moving average of params (None when train.ema_decay = 0)
+
+
+def flat_params(tree) -> jax.Array:
+    """Every array of a parameter tree as one vector, in the tree's leaf order (what
+    `TrainState.opt_state` is kept over)."""
+    return ravel_pytree(tree)[0]
+
+
+def flat_optimizer_state(opt_state, params):
+    """An Adam state kept per parameter array (checkpoints written before the state became
+    one vector) as the state over `flat_params(params)`: every subtree shaped like `params`
+    (the moments) becomes one vector; counts and hyperparameters are kept."""
+    treedef = jax.tree_util.tree_structure(params)
+
+    def per_array(x):
+        return jax.tree_util.tree_structure(x) == treedef
+
+    return jax.tree_util.tree_map(lambda x: flat_params(x) if per_array(x) else x, opt_state,
+                                  is_leaf=per_array)
 
 
 def inference_variables(state: TrainState) -> dict:
@@ -121,16 +144,18 @@ def _state_builder(run):
 
     def build(key):
         variables = init_model_variables(cfg, key, h, w)
-        state = TrainState.create(
+        params = variables["params"]
+        # A strong int32 step: a Python 0 is weakly typed, the step after an update is not,
+        # and the jitted step would compile twice.
+        return TrainState(
+            step=jnp.asarray(0, jnp.int32),
             apply_fn=StereoDiffuer(cfg).apply,
-            params=variables["params"],
-            batch_stats=variables.get("batch_stats", {}),  # {} (not FrozenDict): what apply returns
+            params=params,
             tx=tx,
-            ema_params=jax.tree_util.tree_map(jnp.copy, variables["params"]) if ema else None,
+            opt_state=tx.init(flat_params(params)),
+            batch_stats=variables.get("batch_stats", {}),  # {} (not FrozenDict): what apply returns
+            ema_params=jax.tree_util.tree_map(jnp.copy, params) if ema else None,
         )
-        # A strong int32 step: TrainState.create's Python 0 is weakly typed, the step after
-        # apply_gradients is not, and the jitted step would compile twice.
-        return state.replace(step=jnp.asarray(0, jnp.int32))
 
     return build
 
@@ -345,18 +370,29 @@ def train_step(state: TrainState, batch: dict, key: jax.Array, *, settings: Step
     grad_fn = jax.value_and_grad(compute_loss, has_aux=True)
     (loss, (metrics, new_stats)), grads = grad_fn(state.params, state.batch_stats, batch, key,
                                                   settings)
-    new_state = state.apply_gradients(grads=grads, batch_stats=new_stats)
+    # Adam, the EMA and the checks on one vector each: the same arithmetic per element as
+    # over the tree (the same parameters bit for bit), but a few operations in all instead
+    # of a dozen per parameter array, which cut the smoke config's training step from 4,532
+    # fusions to 3,146 and its trace and compile by about a sixth (docs/performance.md).
+    flat_grads, unflatten = ravel_pytree(grads)
+    flat = flat_params(state.params)
+    updates, opt_state = state.tx.update(flat_grads, state.opt_state, flat)
+    flat = optax.apply_updates(flat, updates)
+    new_state = state.replace(step=state.step + 1, params=unflatten(flat), opt_state=opt_state,
+                              batch_stats=new_stats)
+    finite = jnp.all(jnp.isfinite(flat))
     if settings.ema_decay > 0:
-        new_state = new_state.replace(ema_params=ema_update(
-            state.ema_params, new_state.params, state.step, settings.ema_decay))
+        flat_ema = ema_update(flat_params(state.ema_params), flat, state.step, settings.ema_decay)
+        new_state = new_state.replace(ema_params=unflatten(flat_ema))
+        finite &= jnp.all(jnp.isfinite(flat_ema))
     metrics = dict(metrics)
-    metrics["grad_norm"] = optax.tree.norm(grads)
+    metrics["grad_norm"] = jnp.sqrt(jnp.sum(jnp.square(flat_grads)))
     metrics["lr"] = state.opt_state.hyperparams["learning_rate"]
     # One flag for the loop to carry on the device (no host sync per step): the loss, the
     # gradients and every array that a checkpoint would write are finite.
-    saved = (new_state.params, new_state.batch_stats, new_state.ema_params)
-    metrics["finite"] = (jnp.isfinite(loss) & jnp.isfinite(metrics["grad_norm"])
-                         & jnp.isfinite(optax.tree.norm(saved)))
+    stats = jax.tree_util.tree_leaves(new_stats)
+    metrics["finite"] = (finite & jnp.isfinite(loss) & jnp.all(jnp.isfinite(flat_grads))
+                         & jnp.all(jnp.asarray([jnp.all(jnp.isfinite(x)) for x in stats] or [True])))
     return new_state, metrics
 
 
