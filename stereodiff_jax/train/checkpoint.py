@@ -262,13 +262,11 @@ def _flatten_adam(state, abstract_state):
     from stereodiff_jax.train import step as step_lib
 
     want = jax.tree_util.tree_structure(abstract_state.opt_state)
-    shardings = jax.tree_util.tree_map(lambda x: getattr(x, "sharding", None),
-                                       abstract_state.opt_state)
+    leaves = jax.tree_util.tree_leaves(abstract_state.opt_state)
+    placed = all(getattr(x, "sharding", None) is not None for x in leaves)
     flatten = functools.partial(step_lib.flat_optimizer_state, params=state.params)
-    if any(s is None for s in jax.tree_util.tree_leaves(shardings, is_leaf=lambda x: x is None)):
-        opt_state = jax.jit(flatten)(state.opt_state)
-    else:
-        opt_state = jax.jit(flatten, out_shardings=shardings)(state.opt_state)
+    opt_state = jax.jit(flatten, out_shardings=jax.tree_util.tree_map(
+        lambda x: x.sharding, abstract_state.opt_state) if placed else None)(state.opt_state)
     if jax.tree_util.tree_structure(opt_state) != want:
         raise ValueError(f"the optimiser state {jax.tree_util.tree_structure(opt_state)} does "
                          f"not flatten to this run's {want}")

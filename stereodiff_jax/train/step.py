@@ -370,10 +370,10 @@ def train_step(state: TrainState, batch: dict, key: jax.Array, *, settings: Step
     grad_fn = jax.value_and_grad(compute_loss, has_aux=True)
     (loss, (metrics, new_stats)), grads = grad_fn(state.params, state.batch_stats, batch, key,
                                                   settings)
-    # Adam, the EMA and the checks on one vector each: the same arithmetic per element as
-    # over the tree (the same parameters bit for bit), but a few operations in all instead
-    # of a dozen per parameter array, which cut the smoke config's training step from 4,532
-    # fusions to 3,146 and its trace and compile by about a sixth (docs/performance.md).
+    # Adam, the EMA and the checks on one vector each: optax's arithmetic per element, but
+    # a few operations in all instead of a dozen per parameter array (the demo config's
+    # step: 5,929 -> 3,427 fusions, a quarter off the trace, 0.87x the step time;
+    # docs/performance.md "The optimiser over one vector").
     flat_grads, unflatten = ravel_pytree(grads)
     flat = flat_params(state.params)
     updates, opt_state = state.tx.update(flat_grads, state.opt_state, flat)
@@ -390,9 +390,8 @@ def train_step(state: TrainState, batch: dict, key: jax.Array, *, settings: Step
     metrics["lr"] = state.opt_state.hyperparams["learning_rate"]
     # One flag for the loop to carry on the device (no host sync per step): the loss, the
     # gradients and every array that a checkpoint would write are finite.
-    stats = jax.tree_util.tree_leaves(new_stats)
     metrics["finite"] = (finite & jnp.isfinite(loss) & jnp.all(jnp.isfinite(flat_grads))
-                         & jnp.all(jnp.asarray([jnp.all(jnp.isfinite(x)) for x in stats] or [True])))
+                         & jnp.all(jnp.isfinite(flat_params(new_stats))))
     return new_state, metrics
 
 
