@@ -20,6 +20,7 @@ def get_config() -> ml_collections.ConfigDict:
 
     m = c.model = ml_collections.ConfigDict()
     m.max_disp = 192  # D; a multiple of 64 (the H/16 volume has D/16 planes, halved twice)
+    m.volume_max_disp = 0  # ours: the cost volumes' range when wider than D (0: D); test-time probe
     m.stem_channels = 32  # stem convs of the feature extractor
     m.channels = (32, 64, 128, 128)  # layer1..layer4 widths (GwcNet-gc)
     m.blocks = (3, 16, 3, 3)  # BasicBlocks per layer

@@ -230,7 +230,8 @@ def _compiled_predict(variables, lp, rp, key, table, settings: SamplerSettings, 
             h, w = size
             raise InputTooLargeError(
                 f"a {w} x {h} pair (padded {lp.shape[2]} x {lp.shape[1]}) needs about "
-                f"{_size(need)} for {settings.model.max_disp}-px disparities, over the budget "
+                f"{_size(need)} for {settings.model.volume_max_disp or settings.model.max_disp}"
+                f"-px disparities, over the budget "
                 f"of {_size(memory_budget)}; downscale the pair (and its "
                 f"disparities) or pass a larger memory_budget")
     return exe

@@ -1,5 +1,7 @@
 """Model pieces against direct NumPy implementations of the paper's equations."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -11,7 +13,8 @@ from stereodiff_jax.models.aggregation import Gamma
 from stereodiff_jax.models.attention import ConfidenceCrossAttention
 from stereodiff_jax.models.features import FeatureExtractor
 from stereodiff_jax.models.sap import SAP
-from stereodiff_jax.models.stereodiffuer import ModelConfig, abstract_variables, param_breakdown
+from stereodiff_jax.models.stereodiffuer import (ModelConfig, StereoDiffuer, abstract_variables,
+                                                param_breakdown)
 from stereodiff_jax.models.unet import ConditionalUNet
 
 RNG = np.random.default_rng(0)
@@ -199,11 +202,19 @@ def test_small_config_parameter_counts_match_spec():
     from configs import small
     from stereodiff_jax.config import model_config
 
-    counts = param_breakdown(abstract_variables(model_config(small.get_config()), 128, 256)["params"])
+    cfg = model_config(small.get_config())
+    variables = abstract_variables(cfg, 128, 256)
+    counts = param_breakdown(variables["params"])
     spec = {"backbone": 0.379e6, "regularization": 0.980e6, "sap_attention": 0.060e6,
             "unet": 0.639e6, "total": 2.06e6}
     for k, v in spec.items():
         assert abs(counts[k] - v) / v < 0.10, (k, counts[k], v)
+    # The same variables build volumes of twice the range (model.volume_max_disp): no
+    # parameter depends on the number of disparity planes.
+    wide = dataclasses.replace(cfg, volume_max_disp=2 * cfg.max_disp)
+    x = jax.ShapeDtypeStruct((1, 64, 128, 3), jnp.float32)
+    out = jax.eval_shape(lambda v, l, r: StereoDiffuer(wide).apply(v, l, r), variables, x, x)
+    assert out.disp_init.shape == (cfg.scales, 1, 64, 128)
 
 
 def test_config_rejects_bad_values():
@@ -211,6 +222,9 @@ def test_config_rejects_bad_values():
         ModelConfig(max_disp=48)
     with pytest.raises(ValueError, match="refine_stride"):
         ModelConfig(refine_stride=3)
+    for bad in (96, 64):  # not a multiple of 64; below max_disp
+        with pytest.raises(ValueError, match="volume_max_disp"):
+            ModelConfig(max_disp=128, volume_max_disp=bad)
     with pytest.raises(ValueError, match="unknown model config fields"):
         ModelConfig.from_dict({"max_disparity": 192})
     with pytest.raises(ValueError, match="guided_sigma_r"):

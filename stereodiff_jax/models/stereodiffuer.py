@@ -50,6 +50,12 @@ class ModelConfig:
     """
 
     max_disp: int = 192
+    # The cost volumes' range in px, when it is to differ from max_disp (0: max_disp). Ours.
+    # max_disp fixes the refinement's normalised space norm(D) = 2 D / max_disp - 1 and the
+    # training mask; the parameters do not depend on the number of disparity planes, so one
+    # set of weights can build wider volumes than it trained with (docs/kitti.md: the
+    # soft-argmin near the top of a volume's range reads low).
+    volume_max_disp: int = 0
     stem_channels: int = 32
     channels: tuple = (32, 64, 128, 128)
     blocks: tuple = (3, 16, 3, 3)
@@ -125,6 +131,10 @@ class ModelConfig:
                 f"max_disp={self.max_disp} must be a multiple of 64: the H/16 volume has "
                 f"max_disp/16 planes, which its hourglass halves twice"
             )
+        if self.volume_max_disp % SIZE_MULTIPLE or 0 < self.volume_max_disp < self.max_disp:
+            raise ValueError(
+                f"volume_max_disp={self.volume_max_disp} must be 0 (max_disp) or a multiple "
+                f"of 64 of at least max_disp={self.max_disp}")
         if self.refine_stride not in (1, 2, 4):
             raise ValueError(f"refine_stride must be 1, 2 or 4, got {self.refine_stride}")
         if self.conv3d_impl not in ("auto", "fast", "lax", "onednn"):
@@ -242,7 +252,7 @@ class StereoDiffuer(nn.Module):
         volumes = []
         for k in range(K):  # k = 0 coarsest (pool 2^(K-1)) ... K - 1 finest (pool 1)
             f = 2 ** (K - 1 - k)
-            dk = c.max_disp // (4 * f)
+            dk = (c.volume_max_disp or c.max_disp) // (4 * f)
             volumes.append(combined_volume(avg_pool(gl, f), avg_pool(gr, f), avg_pool(cl, f),
                                            avg_pool(cr, f), dk, c.num_groups))
         costs = coarse_to_fine(self.gammas, volumes, train)
