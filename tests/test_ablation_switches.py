@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from stereodiff_jax.train import step as step_lib
-from stereodiff_jax.config import load_config
+from stereodiff_jax.config import config_to_json, load_config
 from stereodiff_jax.models import attention_modules as am
 
 
@@ -95,16 +95,32 @@ def test_non_local_matches_the_embedded_gaussian_block():
     np.testing.assert_allclose(m.apply(m.init(jax.random.PRNGKey(0), F), F), F, atol=0)
 
 
+# Abstract training states by model config, shared by the tests below: the pyramid test's
+# configs differ from the switch test's only in `diffusion.train_refine_scales`, which
+# shapes no parameter (an initialiser's trace is about 4 s of a switch's 9).
+_STATES = {}
+
+
+def _abstract_state(c):
+    k = (config_to_json(c.model), tuple(c.train.crop_size))
+    if k not in _STATES:
+        _STATES[k] = jax.eval_shape(lambda key: step_lib.create_train_state(c, key),
+                                    jax.random.PRNGKey(0))
+    return _STATES[k]
+
+
+def _abstract_batch(c):
+    h, w = c.train.crop_size
+    return {"left": jax.ShapeDtypeStruct((1, h, w, 3), jnp.uint8),
+            "right": jax.ShapeDtypeStruct((1, h, w, 3), jnp.uint8),
+            "disp": jax.ShapeDtypeStruct((1, h, w), jnp.float32),
+            "valid": jax.ShapeDtypeStruct((1, h, w), jnp.bool_)}
+
+
 def _abstract_step(c):
     settings = step_lib.StepSettings.from_config(c)
-    state = jax.eval_shape(lambda k: step_lib.create_train_state(c, k), jax.random.PRNGKey(0))
-    h, w = c.train.crop_size
-    batch = {"left": jax.ShapeDtypeStruct((1, h, w, 3), jnp.uint8),
-             "right": jax.ShapeDtypeStruct((1, h, w, 3), jnp.uint8),
-             "disp": jax.ShapeDtypeStruct((1, h, w), jnp.float32),
-             "valid": jax.ShapeDtypeStruct((1, h, w), jnp.bool_)}
     return settings, jax.eval_shape(lambda s, b: step_lib.train_step(
-        s, b, jax.random.PRNGKey(0), settings=settings), state, batch)
+        s, b, jax.random.PRNGKey(0), settings=settings), _abstract_state(c), _abstract_batch(c))
 
 
 @pytest.mark.parametrize("field,value", [("attention", a) for a in am.ATTENTIONS]
@@ -138,7 +154,10 @@ def test_pyramid_switch_reindexes_the_loss_from_the_finest(scales, refine, expec
     c.diffusion.train_refine_scales = refine
     s = step_lib.StepSettings.from_config(c)
     assert s.refine_scales == expect_scales and s.loss_weights == expect_weights
-    _, (_, metrics) = _abstract_step(c)
+    # the loss's forward pass names the terms; every switch's backward is traced above
+    state = _abstract_state(c)
+    _, (metrics, _) = jax.eval_shape(lambda p, st, b: step_lib.compute_loss(
+        p, st, b, jax.random.PRNGKey(0), s), state.params, state.batch_stats, _abstract_batch(c))
     assert {k for k in metrics if k.startswith("ref_")} == {f"ref_{k}" for k in expect_scales}
 
 
