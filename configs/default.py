@@ -150,6 +150,9 @@ def get_config() -> ml_collections.ConfigDict:
     # fraction of pairs from the "outdoor" family (a road ramping over the scene's range to
     # a horizon, things standing on it, façades, a driving camera's exposure), drawn first
     da.natural_outdoor = 0.0
+    # probability that an outdoor scene holds specular highlights (wet road, car bodies) that
+    # move between the views by their own disparity, not the surface's (natural.SceneSettings)
+    da.natural_specular = 0.0
     # a folder of your own photographs to texture the natural scenes with, instead of the
     # bundled ones (every image file under it; "" = the bundled ones)
     da.photos = ""

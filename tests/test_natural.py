@@ -140,6 +140,35 @@ def test_a_folder_of_photographs_replaces_the_bundled_ones(tmp_path):
         train_loop.build_source(cfg, "train")
 
 
+def test_specular_highlights_move_by_their_own_disparity_and_leave_the_geometry():
+    """A highlight is centred at x in the left view and at x - d_v in the right, with d_v
+    below the surface's d, drawn only on its layer's pixels; switched on, a scene keeps its
+    disparity and occlusions and only brightens its views."""
+    H, W = 40, 120
+    disp = np.full((H, W), 30.0, np.float32)
+    ids = np.ones((H, W), np.int32)
+    ids[:, :10] = 0  # a strip of far background: never lit
+    left, right, spots = natural.specular_highlights(np.random.default_rng(3), disp, ids, ids,
+                                                     count=(1, 1))
+    (x, y, d, d_v), = spots
+    assert d == 30.0 and 0.0 <= d_v < 0.8 * d and ids[y, x] == 1
+    assert np.unravel_index(np.argmax(left), left.shape) == (y, x)
+    ry, rx = np.unravel_index(np.argmax(right), right.shape)
+    assert x - d_v > 10.5  # this seed's right centre lies on the lit layer (x 60, d_v 5.7)
+    assert ry == y and abs(rx - (x - d_v)) <= 0.5
+    assert not left[:, :10].any() and not right[:, :10].any()
+    st = natural.SceneSettings(family="outdoor", num_objects=(6, 10))
+    plain = natural.render_natural(5, 64, 160, 48.0, st)
+    lit = natural.render_natural(5, 64, 160, 48.0, dataclasses.replace(st, specular=1.0))
+    for k in ("disp", "noc"):
+        np.testing.assert_array_equal(lit[k], plain[k])
+    for k in ("left", "right"):
+        gain = lit[k].astype(np.int32) - plain[k].astype(np.int32)
+        assert gain.min() >= 0 and gain.max() > 0, k
+    with pytest.raises(ValueError, match="specular"):
+        natural.SceneSettings(specular=1.5)
+
+
 def test_natural_dataset_switches_and_errors():
     ds = natural.NaturalStereo(size=4, height=48, width=96, max_disp=32.0, seed=2,
                                settings=natural.SceneSettings(num_objects=(2, 4)), mix=0.5)
@@ -159,8 +188,10 @@ def test_natural_dataset_switches_and_errors():
 
     cfg = small.get_config()
     cfg.data.train, cfg.data.natural_size, cfg.data.natural_family = "natural", 3, "single_image"
+    cfg.data.natural_specular = 0.25
     src = train_loop.build_source(cfg, "train")
     assert len(src) == 3 and src.settings.family == "single_image"
+    assert src.settings.specular == 0.25
     cfg.data.natural_family = "cars"
     with pytest.raises(ValueError, match="config.data.natural_"):
         train_loop.build_source(cfg, "train")

@@ -16,7 +16,9 @@ Three scene families, all rendered by one exact layered renderer (`render_layers
   shadows); a far background; vehicles, poles, signs, trunks standing on the road at the
   row where its disparity equals theirs, sized by their disparity (metres x d / B); side
   façades receding to the vanishing point; the exposure of a dark scene, a gain difference
-  between the two cameras and sensor noise (`render_natural`).
+  between the two cameras and sensor noise (`render_natural`); with `specular`, highlights
+  on the road and on things that sit at their own disparity, not the surface's
+  (`specular_highlights`).
 
 The photographs are the ones scikit-image and matplotlib install (`PHOTOS`): never the
 Middlebury Motorcycle pair scikit-image also ships, nor anything of the evaluation sets.
@@ -28,7 +30,9 @@ disparity among those covering it (the nearest surface). The right pixel (x_r, y
 k at the left coordinate x_l solving x_l - d_k(x_l, y) = x_r (a contraction, solved by
 fixed-point iteration to < 1e-4 px), and shows the nearest layer among those whose mask
 holds x_l. So right(x - d(x)) = left(x) wherever the left pixel is visible in both views
-(`noc`), up to the texture's bilinear interpolation.
+(`noc`), up to the texture's bilinear interpolation. Specular highlights are the one
+view-dependent term: they are added to the views, never to the disparity, which stays the
+surfaces' (what a LiDAR measures).
 
 Everything is a pure function of (seed, index).
 """
@@ -350,7 +354,7 @@ def render_layers(layers, height: int, width: int, *, iterations: int = 24):
     rows = np.arange(H)[:, None]
     noc = ok & (id_r[rows, xt] == id_l[:, :W]) & (np.abs(xl_r[rows, xt] - xs) < 1.0)
     return {"left": left, "right": right, "disp": disp.astype(np.float32), "noc": noc,
-            "layer_left": id_l[:, :W]}
+            "layer_left": id_l[:, :W], "layer_right": id_r}
 
 
 def _shape_mask(rng: np.random.Generator, H: int, Wc: int, W: int, size: float) -> np.ndarray:
@@ -420,6 +424,9 @@ class SceneSettings:
       exposure: "outdoor" only: the scene's exposure, a gain on both views from U(exposure)
         (below 1: a dark scene).
       gain_diff: "outdoor" only: each view's own gain differs by up to this fraction.
+      specular: "outdoor" only: the probability that a scene holds specular highlights
+        (`specular_highlights`: wet road, car bodies), drawn from a random stream of their
+        own, so the scene is otherwise the one rendered without them.
       photos: a folder of photographs to cut textures from instead of the bundled ones
         (every image file under it; "" = the bundled ones).
     """
@@ -432,6 +439,7 @@ class SceneSettings:
     noise: float = 3.0
     exposure: tuple = (0.35, 1.0)
     gain_diff: float = 0.08
+    specular: float = 0.0
     photos: str = ""
 
     def __post_init__(self):
@@ -450,7 +458,7 @@ class SceneSettings:
         if not 0 < e0 <= e1 or not 0.0 <= float(self.gain_diff) < 1.0:
             raise ValueError(f"exposure {self.exposure} must satisfy 0 < min <= max and "
                              f"gain_diff {self.gain_diff} lie in [0, 1)")
-        for name in ("curved", "low_contrast"):
+        for name in ("curved", "low_contrast", "specular"):
             if not 0.0 <= float(getattr(self, name)) <= 1.0:
                 raise ValueError(f"{name} = {getattr(self, name)} is a probability in [0, 1]")
 
@@ -657,6 +665,42 @@ def outdoor_layers(rng: np.random.Generator, H: int, W: int, max_disp: float,
     return layers
 
 
+def specular_highlights(rng: np.random.Generator, disp: np.ndarray, layer_left: np.ndarray,
+                        layer_right: np.ndarray, count: tuple = (1, 6)):
+    """Highlights that move between the views by their own disparity, not the surface's.
+
+    A mirror-like surface (a wet road, a car body) shows a light's reflection at the light's
+    virtual image, behind the surface: the highlight's disparity d_v is a fraction U(0, 0.8)
+    of the surface's d at its left position, so a matcher that follows it reads the surface
+    too far. Each highlight sits on a pixel of a layer other than the far background (layer
+    0), is an elliptical Gaussian (sigma_x U(1, 4) px, sigma_y 1-3 times it: streaks on a
+    road), of U(40, 160) grey levels, centred at (x, y) in the left view and (x - d_v, y) in
+    the right, and drawn only on that layer's pixels in each view.
+
+    Returns (left [H, W], right [H, W] float32 grey levels to add, [(x, y, d, d_v), ...]).
+    """
+    H, W = disp.shape
+    add = [np.zeros((H, W), np.float32), np.zeros((H, W), np.float32)]
+    ys, xs = np.nonzero(layer_left >= 1)
+    spots = []
+    if not len(ys):
+        return add[0], add[1], spots
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
+    for _ in range(int(rng.integers(count[0], count[1] + 1))):
+        i = int(rng.integers(len(ys)))
+        y, x = int(ys[i]), int(xs[i])
+        k, d = int(layer_left[y, x]), float(disp[y, x])
+        d_v = d * float(rng.uniform(0.0, 0.8))
+        sx = float(rng.uniform(1.0, 4.0))
+        sy = sx * float(rng.uniform(1.0, 3.0))
+        amp = np.float32(rng.uniform(40.0, 160.0))
+        for view, (cx, ids) in enumerate(((x, layer_left), (x - d_v, layer_right))):
+            g = np.exp(-0.5 * (((xx - cx) / sx) ** 2 + ((yy - y) / sy) ** 2)).astype(np.float32)
+            add[view] += amp * g * (ids == k)
+        spots.append((x, y, d, d_v))
+    return add[0], add[1], spots
+
+
 def render_natural(seed: int, height: int, width: int, max_disp: float,
                    settings: SceneSettings = SceneSettings()) -> dict:
     """One natural scene: dict(left, right uint8 [H, W, 3], disp float32 [H, W], valid (all
@@ -665,6 +709,14 @@ def render_natural(seed: int, height: int, width: int, max_disp: float,
     layers = scene_layers(rng, height, width, float(max_disp), settings)
     out = render_layers(layers, height, width)
     gains = (1.0, 1.0)
+    if settings.family == "outdoor" and settings.specular > 0:
+        srng = np.random.default_rng([seed, 37])  # their own stream: the scene is unchanged
+        if srng.uniform() < settings.specular:
+            hl, hr, _ = specular_highlights(srng, out["disp"], out["layer_left"],
+                                            out["layer_right"])
+            tint = srng.uniform(0.9, 1.0, 3).astype(np.float32)  # a light's colour, near white
+            out["left"] = out["left"] + hl[..., None] * tint
+            out["right"] = out["right"] + hr[..., None] * tint
     if settings.family == "outdoor":  # a driving camera: exposure, two cameras' gains
         g = float(rng.uniform(*settings.exposure))
         gains = tuple(g * (1.0 + float(rng.uniform(-1, 1)) * settings.gain_diff) for _ in "lr")

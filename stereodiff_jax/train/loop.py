@@ -75,6 +75,7 @@ def build_source(config: ml_collections.ConfigDict, which: str = "train"):
             settings = SceneSettings(
                 family=str(d.get("natural_family", "objects")),
                 max_disp_range=tuple(d.get("natural_max_disp_range", (0.3, 0.95))),
+                specular=float(d.get("natural_specular", 0.0)),
                 photos=str(d.get("photos", "") or ""))
             if settings.photos:  # read them here, so a bad file stops the run before it starts
                 photo_bank(settings.photos)
