@@ -100,7 +100,7 @@ def main(argv=None):
                              f"{models[0]} D = {base_config.model.max_disp}: held-out sets "
                              "are built for one range")
     sources = held_out_sources(base_config, args.pairs, with_real=True,
-                               with_outdoor="outdoor" in wanted)
+                               with_outdoor=any(d.startswith("outdoor") for d in wanted))
     unknown = set(wanted) - set(sources)
     if unknown:
         raise SystemExit(f"--datasets: unknown {sorted(unknown)}; choose from {sorted(sources)}")

@@ -127,11 +127,12 @@ def test_gradient_reaches_every_parameter(fit):
 def test_predict_any_size_and_residual_start(config):
     variables = inference.init_variables(config, jax.random.PRNGKey(0))
     rng = np.random.default_rng(1)
-    left = rng.integers(0, 256, (101, 203, 3), dtype=np.uint8)
+    # odd sizes, padded to the H x W of the fitted model's predict: one program for both
+    left = rng.integers(0, 256, (41, 53, 3), dtype=np.uint8)
     right = np.roll(left, -4, axis=1)
     pred = inference.predict(variables, left, right, config=config, num_steps=4)
     for a in (pred.refined, pred.initial, pred.confidence):
-        assert a.shape == (101, 203) and a.dtype == np.float32 and np.isfinite(a).all()
+        assert a.shape == (41, 53) and a.dtype == np.float32 and np.isfinite(a).all()
     # untrained: the zero-initialised last conv makes y0_hat = norm(D_ini), so the sampler
     # returns D_ini itself (within the clip range)
     np.testing.assert_allclose(pred.refined, pred.initial, atol=1e-3)
@@ -140,7 +141,7 @@ def test_predict_any_size_and_residual_start(config):
         inference.predict(variables, left, right[:, :-1], config=config)
     # the compiled program's memory estimate is checked before it runs (same program, cached)
     with pytest.raises(inference.InputTooLargeError,
-                       match=r"a 203 x 101 pair \(padded 256 x 128\) needs about .* over the "
+                       match=r"a 53 x 41 pair \(padded 64 x 64\) needs about .* over the "
                              r"budget of 0\.0 MiB"):
         inference.predict(variables, left, right, config=config, num_steps=4, memory_budget=1)
 

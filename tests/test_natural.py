@@ -354,7 +354,11 @@ def test_the_outdoor_held_out_set_is_outdoor_and_of_an_unseen_seed():
 
     config = small_outdoor.get_config()
     assert "outdoor" not in heldout.held_out_sources(config, 1)
-    src = heldout.held_out_sources(config, 1, with_outdoor=True)["outdoor"]
+    both = heldout.held_out_sources(config, 1, with_outdoor=True)
+    src = both["outdoor"]
+    lit = both["outdoor_specular"]  # the same scenes, every one with highlights
+    assert lit.seed == src.seed and lit.settings.specular == 1.0 and src.settings.specular == 0
+    np.testing.assert_array_equal(lit[0]["disp"], src[0]["disp"])
     s = src[0]
     assert s["left"].shape[:2] == heldout.OUTDOOR_HW and "outdoor" in s["id"]
     seeds = {build_source(config, w).seed for w in ("train", "val")}

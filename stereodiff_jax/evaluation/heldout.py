@@ -14,7 +14,10 @@ Used by the learning curves (benchmarks/learning_curve.py) and the ablation runn
     generator's "outdoor" family (a road ramping over the range to a horizon, things on it)
     with a seed no config trains or validates on (synthetic_seed + OUTDOOR_SEED_OFFSET), at
     a KITTI-like aspect (OUTDOOR_HW): where two real KITTI pairs are too few to tell two
-    models apart.
+    models apart;
+  - `outdoor_specular` (with `outdoor`): the same scenes with specular highlights
+    (`natural.specular_highlights`, every scene; each is its `outdoor` scene plus the
+    spots): how far a model follows a highlight's own disparity.
 """
 
 from __future__ import annotations
@@ -35,7 +38,7 @@ REGIONS = ("all", "edge", "non_edge")
 def held_out_sources(config, pairs: int, with_real: bool = False,
                      with_outdoor: bool = False) -> dict:
     """{name: source}; `with_real` adds "real" when its folder exists, `with_outdoor` adds
-    "outdoor" (`pairs` scenes)."""
+    "outdoor" and "outdoor_specular" (`pairs` scenes each)."""
     from stereodiff_jax.data.datasets import BundledMiddlebury
     from stereodiff_jax.data.synthetic import SyntheticStereo
     from stereodiff_jax.data.synthetic_planes import PlanesStereo
@@ -54,6 +57,8 @@ def held_out_sources(config, pairs: int, with_real: bool = False,
 
         out["real"] = RealPairs(REAL_ROOT)
     if with_outdoor:
+        import dataclasses
+
         from stereodiff_jax.data.natural import NaturalStereo, SceneSettings
 
         out["outdoor"] = NaturalStereo(
@@ -62,6 +67,8 @@ def held_out_sources(config, pairs: int, with_real: bool = False,
             settings=SceneSettings(family="outdoor",
                                    max_disp_range=tuple(config.data.get(
                                        "natural_max_disp_range", (0.3, 0.95)))))
+        out["outdoor_specular"] = dataclasses.replace(
+            out["outdoor"], settings=dataclasses.replace(out["outdoor"].settings, specular=1.0))
     return out
 
 
