@@ -242,6 +242,17 @@ def test_failing_save_stops_with_a_clear_error_and_keeps_the_last_checkpoint(ful
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+def test_reading_a_run_logs_no_warnings(full, caplog):
+    """Reading a run's weights (evaluate, cli.weights) opens orbax read-only, which logs
+    what it turns off at WARNING unless told not to: lines a user takes for errors."""
+    import logging
+
+    with caplog.at_level(logging.INFO):
+        restore_variables(str(full))
+    loud = [r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING]
+    assert not loud, loud
+
+
 def test_corrupt_and_empty_checkpoints_name_the_folder_and_step(full, tmp_path):
     work = tmp_path / "run"
     shutil.copytree(full, work)

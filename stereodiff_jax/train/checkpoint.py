@@ -134,15 +134,25 @@ class Checkpointer:
     def __init__(self, directory: str, *, max_to_keep: int = 3, async_save: bool = True,
                  read_only: bool = False):
         self.directory = os.path.abspath(directory)
-        self.manager = ocp.CheckpointManager(
-            self.directory,
-            options=ocp.CheckpointManagerOptions(
-                max_to_keep=max_to_keep, create=not read_only, read_only=read_only,
-                enable_async_checkpointing=async_save,
-                # leftovers of a save that was killed (they would otherwise stay forever)
-                cleanup_tmp_directories=not read_only),
-            item_names=("state", "config", "data"),
-        )
+        from absl import logging as absl_logging
+
+        # A read-only manager makes orbax log three WARNING lines (what it turns off, that
+        # the folder is read-only) on every read of a run, which a user takes for errors.
+        verbosity = absl_logging.get_verbosity()
+        if read_only:
+            absl_logging.set_verbosity(absl_logging.ERROR)
+        try:
+            self.manager = ocp.CheckpointManager(
+                self.directory,
+                options=ocp.CheckpointManagerOptions(
+                    max_to_keep=max_to_keep, create=not read_only, read_only=read_only,
+                    enable_async_checkpointing=async_save,
+                    # leftovers of a save that was killed (they would otherwise stay forever)
+                    cleanup_tmp_directories=not read_only),
+                item_names=("state", "config", "data"),
+            )
+        finally:
+            absl_logging.set_verbosity(verbosity)
         self._pending = None  # the step of the save in flight (its errors surface later)
 
     def latest_step(self) -> Optional[int]:
