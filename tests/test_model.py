@@ -242,17 +242,40 @@ def test_option_variants_trace_with_consistent_shapes(config, batch, overrides):
     assert refined.shape == initial.shape == conf.shape == spread.shape == (1, H, W)
 
 
-def test_lax_and_fast_conv_forms_give_the_same_network(config):
-    variables = inference.init_variables(config, jax.random.PRNGKey(4))
-    x = jax.random.uniform(jax.random.PRNGKey(5), (1, H, W, 3), minval=-1, maxval=1)
-    outs = {}
+def _convs_3d(jaxpr):
+    """The window strides of every 3-D convolution in a jaxpr, sub-programs included."""
+    found = []
+    for e in jaxpr.eqns:
+        if e.primitive.name == "conv_general_dilated" and e.invars[0].aval.ndim == 5:
+            found.append(tuple(e.params["window_strides"]))
+        for p in e.params.values():
+            for sub in (p if isinstance(p, (tuple, list)) else (p,)):
+                inner = getattr(sub, "jaxpr", None)
+                if inner is not None:
+                    found += _convs_3d(getattr(inner, "jaxpr", inner))
+    return found
+
+
+def test_conv3d_impl_reaches_every_3d_convolution(config):
+    """The switch is wired through the network: with "lax" every 3 x 3 x 3 kernel of the
+    regularisation is one of XLA's 3-D convolutions; with "fast" only the stride-2 ones are
+    (the hybrid form's forward). That the forms compute the same function, values and
+    gradients, is test_layers.py's: a network-level equality could not catch a module that
+    ignored the switch. Traced on shapes only."""
+    variables = abstract_variables(model_config(config), H, W)
+    x = jax.ShapeDtypeStruct((1, H, W, 3), jnp.float32)
+    convs = {}
     for impl in ("fast", "lax"):
         c = config.copy_and_resolve_references()
         c.model.conv3d_impl = impl
         m = StereoDiffuer(model_config(c))
-        outs[impl] = jax.jit(lambda v, x, m=m: m.apply(v, x, jnp.roll(x, -4, axis=2)).disp_init)(
-            variables, x)
-    np.testing.assert_allclose(outs["fast"], outs["lax"], atol=2e-3)
+        jaxpr = jax.make_jaxpr(lambda v, a, b, m=m: m.apply(v, a, b).disp_init)(variables, x, x)
+        convs[impl] = _convs_3d(jaxpr.jaxpr)
+    kernels = sum(v.shape[:3] == (3, 3, 3) for k in variables["params"] if k.startswith("gamma")
+                  for v in jax.tree_util.tree_leaves(variables["params"][k]) if v.ndim == 5)
+    assert len(convs["lax"]) == kernels, (len(convs["lax"]), kernels)
+    stride2 = [s for s in convs["lax"] if s == (2, 2, 2)]
+    assert stride2 and convs["fast"] == stride2, convs["fast"]
 
 
 def _denoiser(config, variables, batch):
@@ -296,8 +319,7 @@ SENSITIVITY_Y_PX = 0.01
 DEPENDENCE_C_PX = 0.01
 
 
-def _condition_stats(config, left, right):
-    variables = inference.init_variables(config, jax.random.PRNGKey(0))
+def _condition_stats(config, variables, left, right):
     model = StereoDiffuer(model_config(config))
     out = jax.jit(lambda v: model.apply(v, left, right))(variables)
     cp = np.asarray(out.condition[-1, ..., :-1]).reshape(-1, out.condition.shape[-1] - 1)
@@ -323,6 +345,15 @@ def test_condition_is_unit_order_at_init_on_a_real_pair(config, scale_by_n, cond
     right = step_lib.normalize_images(jnp.asarray(crop(r)[None]))
     c = config.copy_and_resolve_references()
     c.model.sap_scale_by_n, c.model.cond_norm = scale_by_n, cond_norm
-    med_std, max_abs = _condition_stats(c, left, right)
+    # The smoke config's initialiser (one program, shared with the predict test above) serves
+    # both: N has no parameters, and without the LayerNorm its parameters are left out. Flax
+    # draws each module's parameters from a stream of its own path, so these are the values a
+    # fresh initialisation of `c` gives (median std 2.8 and max 59 either way).
+    variables = inference.init_variables(config, jax.random.PRNGKey(0))
+    if cond_norm == "none":
+        variables = {**variables, "params": {k: v for k, v in variables["params"].items()
+                                             if k != "cond_norm"}}
+    med_std, max_abs = _condition_stats(c, variables, left, right)
+    print(f"C' median channel std {med_std:.3f}, max |C'| {max_abs:.2f}")
     ok = 0.05 < med_std < 5.0 and max_abs < 30.0
     assert ok == unit_order, (med_std, max_abs)
