@@ -1,5 +1,5 @@
-"""Pieces the benchmark scripts share: writing a result as OUT.json + OUT.md, and a random
-training batch of a run's crop size. (Run as `python benchmarks/NAME.py`, a script finds
+"""Pieces the benchmark scripts share: writing a result as OUT.json + OUT.md, a random
+training batch of a run's crop size, and the arguments and run of the real-pair probes. (Run as `python benchmarks/NAME.py`, a script finds
 this module beside it.)"""
 
 from __future__ import annotations
@@ -30,3 +30,42 @@ def random_train_batch(run, disp_high: float, rng=None) -> dict:
             "right": rng.integers(0, 256, (B, h, w, 3)).astype(np.uint8),
             "disp": rng.uniform(1, disp_high, (B, h, w)).astype(np.float32),
             "valid": np.ones((B, h, w), bool)}
+
+
+def add_pair_probe_arguments(ap, *, weights: str, pairs: str, out: str) -> None:
+    """The arguments every real-pair probe takes (kitti_probes.py, kitti_scale_probe.py,
+    refiner_input_probe.py): --weights, --root (../shared/data/real), --pairs, --steps, --out."""
+    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    ap.add_argument("--weights", default=weights)
+    ap.add_argument("--root", default=os.path.join(os.path.dirname(repo), "shared", "data",
+                                                   "real"))
+    ap.add_argument("--pairs", default=pairs)
+    ap.add_argument("--steps", type=int, default=4)
+    ap.add_argument("--out", default=out)
+
+
+def run_pair_probe(args, probe, format_md, check_config=None) -> list:
+    """A real-pair probe's run: loads `args.weights` (`check_config(config)` may refuse
+    them), calls `probe(sample, variables, config)` on each of `args.pairs` of the real set
+    at `args.root`, writes OUT.json / OUT.md (`format_md(results, args, seconds)`) and prints
+    the table. Returns the per-pair results."""
+    import time
+
+    from stereodiff_jax.data.datasets import RealPairs
+    from stereodiff_jax.train.weights import load_weights
+
+    t0 = time.perf_counter()
+    variables, config = load_weights(args.weights)
+    if check_config is not None:
+        check_config(config)
+    source = RealPairs(args.root, scenes=args.pairs.split(","))
+    results = []
+    for i in range(len(source)):
+        results.append(probe(source[i], variables, config))
+        print(f"{results[-1]['id']}: done", flush=True)
+    seconds = time.perf_counter() - t0
+    md = format_md(results, args, seconds)
+    write_outputs(args.out, {"weights": args.weights, "steps": args.steps, "seconds": seconds,
+                             "pairs": results}, md)
+    print(md)
+    return results

@@ -26,7 +26,6 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import time
 
 _REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if _REPO not in sys.path:
@@ -179,36 +178,18 @@ def format_md(results, args, seconds) -> str:
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--weights", default="weights/small_outdoor2")
-    ap.add_argument("--root", default=os.path.join(os.path.dirname(_REPO), "shared", "data",
-                                                   "real"))
-    ap.add_argument("--pairs", default="kitti2012_000000,kitti2015_000000")
-    ap.add_argument("--steps", type=int, default=4)
+    from _common import add_pair_probe_arguments, run_pair_probe
+
+    add_pair_probe_arguments(ap, weights="weights/small_outdoor2",
+                             pairs="kitti2012_000000,kitti2015_000000",
+                             out="benchmarks/results/kitti_probes")
     ap.add_argument("--tile_width", type=int, default=384)
     ap.add_argument("--overlap", type=int, default=96)
-    ap.add_argument("--out", default="benchmarks/results/kitti_probes")
     args = ap.parse_args(argv)
     if args.overlap >= args.tile_width:
         ap.error(f"--overlap {args.overlap} must be below --tile_width {args.tile_width}")
-
-    from stereodiff_jax.data.datasets import RealPairs
-    from stereodiff_jax.train.weights import load_weights
-
-    t0 = time.perf_counter()
-    variables, config = load_weights(args.weights)
-    source = RealPairs(args.root, scenes=args.pairs.split(","))
-    results = []
-    for i in range(len(source)):
-        r = probe_pair(source[i], variables, config, args.steps, args.tile_width, args.overlap)
-        results.append(r)
-        print(f"{r['id']}: done", flush=True)
-    seconds = time.perf_counter() - t0
-    md = format_md(results, args, seconds)
-    from _common import write_outputs
-
-    write_outputs(args.out, {"weights": args.weights, "steps": args.steps, "seconds": seconds,
-                             "pairs": results}, md)
-    print(md)
+    run_pair_probe(args, lambda sample, variables, config: probe_pair(
+        sample, variables, config, args.steps, args.tile_width, args.overlap), format_md)
 
 
 if __name__ == "__main__":

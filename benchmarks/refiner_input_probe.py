@@ -157,28 +157,14 @@ def format_md(results, args, seconds) -> str:
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--weights", default="weights/small_outdoor3")
-    ap.add_argument("--root", default=os.path.join(os.path.dirname(_REPO), "shared", "data",
-                                                   "real"))
-    ap.add_argument("--pairs", default="kitti2012_000000,kitti2015_000000")
-    ap.add_argument("--steps", type=int, default=4)
-    ap.add_argument("--out", default="benchmarks/results/refiner_input_probe")
+    from _common import add_pair_probe_arguments, run_pair_probe
+
+    add_pair_probe_arguments(ap, weights="weights/small_outdoor3",
+                             pairs="kitti2012_000000,kitti2015_000000",
+                             out="benchmarks/results/refiner_input_probe")
     args = ap.parse_args(argv)
-
-    from stereodiff_jax.data.datasets import RealPairs
-    from stereodiff_jax.train.weights import load_weights
-
-    t0 = time.perf_counter()
-    variables, config = load_weights(args.weights)
-    source = RealPairs(args.root, scenes=args.pairs.split(","))
-    results = [probe_pair(source[i], variables, config, args.steps) for i in range(len(source))]
-    seconds = time.perf_counter() - t0
-    md = format_md(results, args, seconds)
-    from _common import write_outputs
-
-    write_outputs(args.out, {"weights": args.weights, "steps": args.steps, "seconds": seconds,
-                             "pairs": results}, md)
-    print(md)
+    run_pair_probe(args, lambda sample, variables, config: probe_pair(
+        sample, variables, config, args.steps), format_md)
 
 
 if __name__ == "__main__":
