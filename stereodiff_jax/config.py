@@ -215,6 +215,10 @@ class StepSettings:
     clip_y0: bool = True
     trainable: str = "all"
     refine_window: tuple = ()  # (h, w) px: the U-Net trains on a random window of the crop
+    # The modules whose Adam updates are multiplied by `fresh_lr_scale` (train.init_fresh's,
+    # when train.fresh_lr_scale != 1): a module started fresh on trained weights.
+    fresh_modules: tuple = ()
+    fresh_lr_scale: float = 1.0
 
     @classmethod
     def from_config(cls, config: ml_collections.ConfigDict) -> "StepSettings":
@@ -249,6 +253,13 @@ class StepSettings:
         if trainable not in TRAINABLE:
             raise ValueError(f"train.trainable must be one of {TRAINABLE}, got {trainable!r}")
         window = _refine_window(config)
+        fresh = tuple(str(k) for k in t.get("init_fresh", ()))
+        lr_scale = float(t.get("fresh_lr_scale", 1.0))
+        if not lr_scale > 0:
+            raise ValueError(f"train.fresh_lr_scale must be > 0, got {lr_scale}")
+        if lr_scale != 1.0 and not fresh:
+            raise ValueError(f"train.fresh_lr_scale = {lr_scale} scales the modules of "
+                             f"train.init_fresh, which names none")
         return cls(model=model_config(config),
                    num_timesteps=int(config.diffusion.num_timesteps),
                    cosine_s=float(config.diffusion.cosine_s),
@@ -258,7 +269,8 @@ class StepSettings:
                    refine_loss=str(t.get("refine_loss", "mse")),
                    ema_decay=decay,
                    noised=noised, start=str(d.start), clip_y0=bool(d.clip_y0),
-                   trainable=trainable, refine_window=window)
+                   trainable=trainable, refine_window=window,
+                   fresh_modules=fresh if lr_scale != 1.0 else (), fresh_lr_scale=lr_scale)
 
 
 @dataclasses.dataclass(frozen=True)
