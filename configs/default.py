@@ -111,9 +111,6 @@ def get_config() -> ml_collections.ConfigDict:
     # refinement and its extra condition channels (checkpoint.REFINEMENT_FIELDS) may then
     # differ from the checkpoint's.
     t.init_fresh = ()
-    # The fresh modules' learning rate as a multiple of the schedule's (ours): a module started
-    # from zero beside trained ones that take a fine-tuning rate.
-    t.fresh_lr_scale = 1.0
     t.trainable = "all"  # "refinement": update SAP, attention and U-Net only (stereo part held)
 
     da = c.data = ml_collections.ConfigDict()

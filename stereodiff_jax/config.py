@@ -104,8 +104,17 @@ REMOVED_OPTIONS = {
     ("train", "refine_edge_weight"): 0.0,
     ("train", "refine_mse_weight"): 0.0,
     ("train", "refine_stage_steps"): 0,
+    ("model", "fine_stage"): False,
+    ("model", "fine_radius"): ANY,
+    ("model", "fine_step"): ANY,
+    ("model", "fine_channels"): ANY,
+    ("train", "fresh_lr_scale"): 1.0,
 }
 REMOVED_IN = "4385027"
+# The options removed after REMOVED_IN, and the last commit that has each.
+REMOVED_LATER = {("model", f): "5200a88" for f in ("fine_stage", "fine_radius", "fine_step",
+                                                    "fine_channels")}
+REMOVED_LATER[("train", "fresh_lr_scale")] = "5200a88"
 
 
 def drop_removed_options(config: dict, where: str) -> dict:
@@ -121,7 +130,8 @@ def drop_removed_options(config: dict, where: str) -> dict:
             raise ValueError(
                 f"{where}: {section}.{field} = {value!r} is an option that was removed from "
                 f"stereodiff-jax (only {keep!r}, the behaviour kept, reads); commit "
-                f"{REMOVED_IN} is the last that has it (docs/experiments.md)")
+                f"{REMOVED_LATER.get((section, field), REMOVED_IN)} is the last that has it "
+                f"(docs/experiments.md)")
     return out
 
 
@@ -215,10 +225,6 @@ class StepSettings:
     clip_y0: bool = True
     trainable: str = "all"
     refine_window: tuple = ()  # (h, w) px: the U-Net trains on a random window of the crop
-    # The modules whose Adam updates are multiplied by `fresh_lr_scale` (train.init_fresh's,
-    # when train.fresh_lr_scale != 1): a module started fresh on trained weights.
-    fresh_modules: tuple = ()
-    fresh_lr_scale: float = 1.0
 
     @classmethod
     def from_config(cls, config: ml_collections.ConfigDict) -> "StepSettings":
@@ -253,13 +259,6 @@ class StepSettings:
         if trainable not in TRAINABLE:
             raise ValueError(f"train.trainable must be one of {TRAINABLE}, got {trainable!r}")
         window = _refine_window(config)
-        fresh = tuple(str(k) for k in t.get("init_fresh", ()))
-        lr_scale = float(t.get("fresh_lr_scale", 1.0))
-        if not lr_scale > 0:
-            raise ValueError(f"train.fresh_lr_scale must be > 0, got {lr_scale}")
-        if lr_scale != 1.0 and not fresh:
-            raise ValueError(f"train.fresh_lr_scale = {lr_scale} scales the modules of "
-                             f"train.init_fresh, which names none")
         return cls(model=model_config(config),
                    num_timesteps=int(config.diffusion.num_timesteps),
                    cosine_s=float(config.diffusion.cosine_s),
@@ -269,8 +268,7 @@ class StepSettings:
                    refine_loss=str(t.get("refine_loss", "mse")),
                    ema_decay=decay,
                    noised=noised, start=str(d.start), clip_y0=bool(d.clip_y0),
-                   trainable=trainable, refine_window=window,
-                   fresh_modules=fresh if lr_scale != 1.0 else (), fresh_lr_scale=lr_scale)
+                   trainable=trainable, refine_window=window)
 
 
 @dataclasses.dataclass(frozen=True)

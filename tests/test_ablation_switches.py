@@ -126,16 +126,12 @@ def _abstract_step(c):
 @pytest.mark.parametrize("field,value", [("attention", a) for a in am.ATTENTIONS]
                          + [("refinement", r) for r in ("none", "cnn", "convgru")]
                          + [("scales", 1), ("scales", 2), ("condition", "dini_only"),
-                            ("use_ssb", False), ("use_csb", False), ("fine_stage", True)])
+                            ("use_ssb", False), ("use_csb", False)])
 def test_every_switch_traces_a_training_step(field, value):
     c = load_config("configs/smoke.py")
     c.model[field] = value
-    if field == "fine_stage":  # as configs/small_outdoor_fine.py starts it: fresh, faster
-        c.train.init_fresh, c.train.fresh_lr_scale = ("fine",), 10.0
     settings, (state, metrics) = _abstract_step(c)
     names = set(state.params)
-    assert ("fine" in names) == c.model.get("fine_stage", False)
-    assert settings.fresh_modules == (("fine",) if field == "fine_stage" else ())
     K = c.model.scales
     assert {f"gamma{k}" for k in range(K)} <= names and f"gamma{K}" not in names
     assert ("attention" in names) == (c.model.attention not in ("sap", "none")

@@ -26,6 +26,8 @@ def test_removed_options_read_at_the_kept_value_and_are_refused_at_another():
         bad = {section: {field: value}}
         with pytest.raises(ValueError, match=rf"old\.json: {section}\.{field} = .* removed"):
             drop_removed_options(bad, "old.json")
+    with pytest.raises(ValueError, match="fine_stage = True .* commit 5200a88 is the last"):
+        drop_removed_options({"model": {"fine_stage": True}}, "old.json")
     # no option that is still in the default config is on the removed list
     defaults = load_config(os.path.join(REPO, "configs", "default.py"))
     assert not [k for k in REMOVED_OPTIONS if k[1] in defaults[k[0]]]

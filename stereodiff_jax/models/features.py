@@ -16,8 +16,7 @@ from stereodiff_jax.models.layers import BasicBlock, ConvBN2D, conv2d_fn, he_fan
 
 
 class FeatureExtractor(nn.Module):
-    """Returns (g [B, H/4, W/4, c2 + c3 + c4], c [B, H/4, W/4, concat], l4 [B, H/4, W/4, c4]),
-    and layer1 [B, H/2, W/2, c1] fourth with `with_layer1` (the fine stage's features)."""
+    """Returns (g [B, H/4, W/4, c2 + c3 + c4], c [B, H/4, W/4, concat], l4 [B, H/4, W/4, c4])."""
 
     stem_channels: int = 32
     channels: Sequence[int] = (32, 64, 128, 128)
@@ -28,7 +27,6 @@ class FeatureExtractor(nn.Module):
     dtype: Any = jnp.float32
     remat: bool = False  # rematerialise the normalisations
     conv2d_impl: str = "auto"  # layers.conv2d_fn
-    with_layer1: bool = False
 
     @nn.compact
     def __call__(self, x, train: bool):
@@ -52,4 +50,4 @@ class FeatureExtractor(nn.Module):
                      name="concat0")(g, train)
         c = nn.Conv(self.concat_channels, (1, 1), use_bias=False, kernel_init=he_fan_out,
                     dtype=dt, conv_general_dilated=conv2d_fn(ci), name="concat1")(c)
-        return (g, c, l4, outs[0]) if self.with_layer1 else (g, c, l4)
+        return g, c, l4

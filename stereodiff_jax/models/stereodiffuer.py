@@ -25,7 +25,6 @@ from stereodiff_jax.models.attention import ConfidenceCrossAttention
 from stereodiff_jax.models.attention_modules import ATTENTIONS, make_attention
 from stereodiff_jax.models.cost_volume import avg_pool, combined_volume
 from stereodiff_jax.models.features import FeatureExtractor
-from stereodiff_jax.models.fine_stage import FineStage
 from stereodiff_jax.models.refiners import REFINEMENTS, CNNRefiner, ConvGRURefiner
 from stereodiff_jax.models.layers import REMAT_POLICIES
 from stereodiff_jax.models.regression import (
@@ -97,15 +96,6 @@ class ModelConfig:
     cond_dini_guided: bool = False
     guided_sigma_r: float = 0.15
     guided_radius: int = 2
-    # Ours, off in the paper's config: one step at H/2 on the finest initial map before the
-    # condition is built (models/fine_stage.py): a local correlation of the layer1 features
-    # at offsets -fine_radius .. fine_radius by fine_step (H/2 px) around it, and a dilated
-    # CNN of fine_channels adding a residual. The finest initial map (its loss term, the
-    # condition, the guided cue) then carries the stage's residual.
-    fine_stage: bool = False
-    fine_radius: float = 2.0
-    fine_step: float = 0.5
-    fine_channels: int = 32
     # The diffusion condition (the paper's "diffusion without SAP" row):
     # "dini_and_cprime" (the paper: C' and norm(D_ini)) or "dini_only" (no SAP, no
     # cross-attention: the U-Net sees norm(D_ini), and the image with cond_image).
@@ -164,9 +154,6 @@ class ModelConfig:
         if not (isinstance(self.guided_radius, int) and self.guided_radius >= 1):
             raise ValueError(f"guided_radius must be an integer >= 1 (low-resolution samples), "
                              f"got {self.guided_radius!r}")
-        if not (self.fine_step > 0 and self.fine_radius >= self.fine_step):
-            raise ValueError(f"fine_step must be > 0 and at most fine_radius, got "
-                             f"fine_step={self.fine_step!r}, fine_radius={self.fine_radius!r}")
         if self.attention not in ATTENTIONS:
             raise ValueError(f"attention must be one of {ATTENTIONS}, got {self.attention!r}")
         if self.refinement not in REFINEMENTS:
@@ -225,9 +212,7 @@ class StereoDiffuer(nn.Module):
         dt = jnp.dtype(c.compute_dtype)
         self.features = FeatureExtractor(c.stem_channels, c.channels, c.blocks,
                                          c.concat_channels, c.concat_hidden, c.norm, dt,
-                                         c.remat, c.conv2d_impl, with_layer1=c.fine_stage)
-        if c.fine_stage:
-            self.fine = FineStage(c.fine_radius, c.fine_step, c.fine_channels, dt)
+                                         c.remat, c.conv2d_impl)
         self.gammas = [Gamma(c.gamma_channels, c.conv3d_impl, c.remat, c.norm, dt,
                              c.remat_policy, name=f"gamma{k}") for k in range(c.scales)]
         if c.attention == "sap":
@@ -259,7 +244,7 @@ class StereoDiffuer(nn.Module):
             raise ValueError(f"input {H} x {W} is not a multiple of 64: pad with "
                              f"geometry.pad_to_multiple(x, 64)")
         # Both views through the shared extractor in one batch (BatchNorm sees 2B images).
-        g, cf, l4, *l1 = self.features(jnp.concatenate([left, right], axis=0), train)
+        g, cf, l4 = self.features(jnp.concatenate([left, right], axis=0), train)
         gl, gr = g[:B], g[B:]
         cl, cr = cf[:B], cf[B:]
 
@@ -275,15 +260,11 @@ class StereoDiffuer(nn.Module):
         disp_init, conf, guided = [], [], []
         for k, cost in enumerate(costs):
             d, p = soft_argmin(cost)
-            res = 0.0
-            if c.fine_stage and k == K - 1:  # its residual, H/2 -> full resolution in px
-                r = self.fine(upsample_disparity(d, H // 2, W // 2), l1[0][:B], l1[0][B:])
-                res = upsample_disparity(r, H, W)
-            disp_init.append(upsample_disparity(d, H, W) + res)
+            disp_init.append(upsample_disparity(d, H, W))
             conf.append(p)
             if c.cond_dini_guided:  # scale k is H / (4 2^(K-1-k)); the factor is static
                 guided.append(guided_upsample(d, left, c.guided_sigma_r, c.guided_radius,
-                                              factor=4 * 2 ** (K - 1 - k)) + res)
+                                              factor=4 * 2 ** (K - 1 - k)))
         disp_init = jnp.stack(disp_init)  # [K, B, H, W]
         guided = jnp.stack(guided) if guided else None
 
@@ -410,7 +391,6 @@ def count_params(tree) -> int:
 COMPONENTS = {
     "backbone": ("features",),
     "regularization": tuple(f"gamma{k}" for k in range(NUM_SCALES)),
-    "fine_stage": ("fine",),  # model.fine_stage (ours; 0 without it)
     "sap_attention": ("sap", "attention", "cross_attention", "cond_norm"),
     "unet": ("unet", "refiner"),  # the refinement operator: the U-Net, or a CNN / ConvGRU
 }

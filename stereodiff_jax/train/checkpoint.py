@@ -44,12 +44,6 @@ REFINEMENT_FIELDS = frozenset({
 })
 
 
-# Model fields that shape only the fine stage (model.fine_stage): they may differ from an
-# init_from checkpoint's when the stage starts fresh (train.init_fresh names "fine"), e.g.
-# weights trained without it given one.
-FINE_STAGE_FIELDS = frozenset({"fine_stage", "fine_radius", "fine_step", "fine_channels"})
-
-
 class ConfigMismatchError(ValueError):
     """The checkpoint was written with another architecture or schedule."""
 

@@ -38,7 +38,6 @@ from jax.sharding import PartitionSpec as P
 from stereodiff_jax.config import RunSettings, parse_run
 from stereodiff_jax.train import step as step_lib
 from stereodiff_jax.train.checkpoint import (
-    FINE_STAGE_FIELDS,
     REFINEMENT_FIELDS,
     Checkpointer,
     CheckpointSaveError,
@@ -287,9 +286,8 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, progress: bool = T
             fresh = loop.init_fresh
             variables, saved = restore_variables(loop.init_from)
             refines_fresh = any(k in step_lib.REFINEMENT_OPERATORS for k in fresh)
-            ignore = ((REFINEMENT_FIELDS if refines_fresh else frozenset())
-                      | (FINE_STAGE_FIELDS if "fine" in fresh else frozenset()))
-            check_compatible(saved.to_dict(), config.to_dict(), loop.init_from, ignore)
+            check_compatible(saved.to_dict(), config.to_dict(), loop.init_from,
+                             REFINEMENT_FIELDS if refines_fresh else frozenset())
             state = step_lib.start_from(state, jax.device_put(dict(variables), repl), fresh)
             if is_main:
                 kept = f" ({', '.join(fresh)} freshly initialised)" if fresh else ""

@@ -360,15 +360,6 @@ def ema_update(ema, params, step, decay: float):
     return jax.tree_util.tree_map(lambda e, p: d * e + (1.0 - d) * p, ema, params)
 
 
-def scale_module_updates(updates: jax.Array, params, modules: tuple, scale: float) -> jax.Array:
-    """The flat update vector (`flat_params(params)`' order) with the entries of the top-level
-    `modules` multiplied by `scale` (train.fresh_lr_scale); a constant vector XLA folds."""
-    factors = {m: jax.tree_util.tree_map(
-        lambda x: jnp.full(x.shape, scale if m in modules else 1.0, updates.dtype), v)
-        for m, v in params.items()}
-    return updates * flat_params(factors)
-
-
 def train_step(state: TrainState, batch: dict, key: jax.Array, *, settings: StepSettings):
     """One optimiser step. Pure: (state, batch, key) -> (new state, metrics).
 
@@ -386,9 +377,6 @@ def train_step(state: TrainState, batch: dict, key: jax.Array, *, settings: Step
     flat_grads, unflatten = ravel_pytree(grads)
     flat = flat_params(state.params)
     updates, opt_state = state.tx.update(flat_grads, state.opt_state, flat)
-    if settings.fresh_modules:
-        updates = scale_module_updates(updates, state.params, settings.fresh_modules,
-                                       settings.fresh_lr_scale)
     flat = optax.apply_updates(flat, updates)
     new_state = state.replace(step=state.step + 1, params=unflatten(flat), opt_state=opt_state,
                               batch_stats=new_stats)
