@@ -32,6 +32,11 @@ def random_train_batch(run, disp_high: float, rng=None) -> dict:
             "valid": np.ones((B, h, w), bool)}
 
 
+def epe_bias_d1(m: dict) -> str:
+    """A probe row's cell: "EPE / signed bias / D1" of a map's scores (px, px, %)."""
+    return f"{m['epe']:.3f} / {m['bias']:+.3f} / {m['d1']:.2f}"
+
+
 def add_pair_probe_arguments(ap, *, weights: str, pairs: str, out: str) -> None:
     """The arguments every real-pair probe takes (kitti_probes.py, kitti_scale_probe.py,
     refiner_input_probe.py): --weights, --root (../shared/data/real), --pairs, --steps, --out."""

@@ -89,6 +89,8 @@ def probe_pair(sample, variables, config, steps, tile_width, overlap) -> dict:
 
 
 def format_md(results, args, seconds) -> str:
+    from _common import epe_bias_d1
+
     lines = [f"# KITTI at a finer test-time volume: `{args.weights}`, {args.steps} steps", "",
              f"`python benchmarks/kitti_scale_probe.py --weights {args.weights}` "
              f"({seconds:.0f} s; tiles of {args.tile_width} columns, {args.overlap} overlap)", "",
@@ -96,10 +98,8 @@ def format_md(results, args, seconds) -> str:
              "|---|---|---:|---:|---|---|---:|"]
     for r in results:
         for name, row in r["rows"].items():
-            i, f = row["initial"], row["refined"]
             lines.append(f"| {r['id']} | {name} | {row['scale']:.3f} | {row['max_disp']} | "
-                         f"{i['epe']:.3f} / {i['bias']:+.3f} / {i['d1']:.2f} | "
-                         f"{f['epe']:.3f} / {f['bias']:+.3f} / {f['d1']:.2f} | "
+                         f"{epe_bias_d1(row['initial'])} | {epe_bias_d1(row['refined'])} | "
                          f"{row['seconds']:.0f} |")
     return "\n".join(lines) + "\n"
 

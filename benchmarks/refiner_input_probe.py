@@ -140,6 +140,8 @@ def probe_pair(sample, variables, config, steps) -> dict:
 
 
 def format_md(results, args, seconds) -> str:
+    from _common import epe_bias_d1
+
     lines = [f"# The refinement on other initial maps: `{args.weights}`, {args.steps} steps", "",
              f"`python benchmarks/refiner_input_probe.py --weights {args.weights}` "
              f"({seconds:.0f} s). EPE / bias / D1 on every valid pixel at the pair's size; "
@@ -148,9 +150,8 @@ def format_md(results, args, seconds) -> str:
              "|---|---|---|---|"]
     for r in results:
         for name, row in r["rows"].items():
-            i, f = row["initial"], row["refined"]
-            lines.append(f"| {r['id']} | {name} | {i['epe']:.3f} / {i['bias']:+.3f} / "
-                         f"{i['d1']:.2f} | {f['epe']:.3f} / {f['bias']:+.3f} / {f['d1']:.2f} |")
+            lines.append(f"| {r['id']} | {name} | {epe_bias_d1(row['initial'])} | "
+                         f"{epe_bias_d1(row['refined'])} |")
     return "\n".join(lines) + "\n"
 
 
