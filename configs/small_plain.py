@@ -7,8 +7,11 @@ training scene has such a wall: the "objects" and "single_image" backgrounds alw
 photograph at full contrast, and only objects are ever weakly textured, so the network has
 learnt that what cannot be matched is in front. This piece draws half of those scenes with a
 plain wall behind a few objects (`data.natural_plain_background`, natural.plain_wall) and
-keeps the second piece's outdoor share, from its shipped weights, at a cosine from 5e-5
-(docs/experiments.md, "Plain walls"):
+keeps the second piece's outdoor share, from its shipped weights, at a cosine from 5e-5.
+900 steps (61 minutes on 2 cores) taught the generated walls (24 held-out scenes with them:
+2.213 -> 1.298 px) and moved the real walls back only part of the way (monopoly's from 33.5
+to 25.7 px); the whole real set got worse (1.294 -> 1.337 px: lampshade1 and midd1 worse,
+monopoly 8.12 -> 7.94), so it was not adopted (docs/experiments.md, "Plain walls"):
 
     python train.py --config configs/small_plain.py --workdir runs/plain
 """
