@@ -7,7 +7,9 @@ plain white lampshade of lampshade1 was pushed back with them (1.445 -> 1.775 px
 object in front of a plain wall is plain too with probability 1/2
 (`data.natural_plain_objects`), so plain surfaces are as often in front as behind and only
 the occlusion geometry at their borders tells their depth. The rest is the first piece's,
-at 600 steps:
+at 600 steps (42 minutes on 2 cores). The real set got worse again (1.294 -> 1.353 px:
+monopoly 8.12 -> 8.14, midd1 4.37 -> 5.00, lampshade1 1.45 -> 1.69), so it was not adopted
+(docs/experiments.md, "Plain objects in front of plain walls"):
 
     python train.py --config configs/small_plain2.py --workdir runs/plain2
 """
