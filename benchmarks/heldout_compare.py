@@ -5,8 +5,6 @@
 
 Every held-out set of `stereodiff_jax.evaluation.heldout` can be named (`outdoor`: driving-
 like scenes of a seed no config trains on, the check beside the two real KITTI pairs;
-`indoor` / `indoor_plain`: object scenes of another unseen seed, without and with a plain
-wall behind a few of their objects;
 `real`: the shared real set under its rescaling protocol; `synthetic`, `planes`,
 `motorcycle`). The held-out sets are built from the first weights' config, so every model
 sees the same pairs. Per set: means over pairs of EPE, bad-3 and D1 (> 3 px and > 5 %) of the
@@ -102,8 +100,7 @@ def main(argv=None):
                              f"{models[0]} D = {base_config.model.max_disp}: held-out sets "
                              "are built for one range")
     sources = held_out_sources(base_config, args.pairs, with_real=True,
-                               with_outdoor=any(d.startswith("outdoor") for d in wanted),
-                               with_indoor=any(d.startswith("indoor") for d in wanted))
+                               with_outdoor=any(d.startswith("outdoor") for d in wanted))
     unknown = set(wanted) - set(sources)
     if unknown:
         raise SystemExit(f"--datasets: unknown {sorted(unknown)}; choose from {sorted(sources)}")

@@ -153,11 +153,6 @@ def get_config() -> ml_collections.ConfigDict:
     # probability that an outdoor scene holds specular highlights (wet road, car bodies) that
     # move between the views by their own disparity, not the surface's (natural.SceneSettings)
     da.natural_specular = 0.0
-    # probability that an "objects" / "single_image" scene's background is a plain wall
-    # (contrast 2-30 %, a shading ramp; natural.plain_wall), behind the objects as indoors
-    da.natural_plain_background = 0.0
-    # with a plain wall, the probability that each object in front of it is plain too
-    da.natural_plain_objects = 0.0
     # a folder of your own photographs to texture the natural scenes with, instead of the
     # bundled ones (every image file under it; "" = the bundled ones)
     da.photos = ""

@@ -109,12 +109,17 @@ REMOVED_OPTIONS = {
     ("model", "fine_step"): ANY,
     ("model", "fine_channels"): ANY,
     ("train", "fresh_lr_scale"): 1.0,
+    ("data", "natural_plain_background"): 0.0,
+    ("data", "natural_plain_objects"): 0.0,
 }
 REMOVED_IN = "4385027"
 # The options removed after REMOVED_IN, and the last commit that has each.
 REMOVED_LATER = {("model", f): "5200a88" for f in ("fine_stage", "fine_radius", "fine_step",
                                                     "fine_channels")}
 REMOVED_LATER[("train", "fresh_lr_scale")] = "5200a88"
+# both plain-wall runs (configs/small_plain.py, small_plain2.py) are in 64b2e25
+REMOVED_LATER.update({("data", f): "64b2e25" for f in ("natural_plain_background",
+                                                       "natural_plain_objects")})
 
 
 def drop_removed_options(config: dict, where: str) -> dict:

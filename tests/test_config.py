@@ -28,6 +28,12 @@ def test_removed_options_read_at_the_kept_value_and_are_refused_at_another():
             drop_removed_options(bad, "old.json")
     with pytest.raises(ValueError, match="fine_stage = True .* commit 5200a88 is the last"):
         drop_removed_options({"model": {"fine_stage": True}}, "old.json")
+    with pytest.raises(ValueError, match="natural_plain_background = 0.5 .* commit 64b2e25"):
+        drop_removed_options({"data": {"natural_plain_background": 0.5}}, "old.json")
+    with pytest.raises(ValueError, match="natural_plain_objects = 0.5 .* commit 64b2e25"):
+        drop_removed_options({"data": {"natural_plain_objects": 0.5}}, "old.json")
+    assert drop_removed_options({"data": {"natural_plain_background": 0.0}}, "old.json") == {
+        "data": {}}
     # no option that is still in the default config is on the removed list
     defaults = load_config(os.path.join(REPO, "configs", "default.py"))
     assert not [k for k in REMOVED_OPTIONS if k[1] in defaults[k[0]]]

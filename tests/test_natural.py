@@ -169,61 +169,6 @@ def test_specular_highlights_move_by_their_own_disparity_and_leave_the_geometry(
         natural.SceneSettings(specular=1.5)
 
 
-def test_a_plain_wall_keeps_a_few_of_the_scenes_surfaces_and_its_geometry():
-    """plain_background = 1: the scene's own surfaces, its background and its first `keep`
-    objects (the draws of the stream [seed, 41]), rendered by the same exact renderer; the
-    wall is its photograph at 2-30 % contrast times a linear ramp (the closed form); outdoor
-    scenes ignore the switch."""
-    seed, H, W, D = 4, 64, 128, 32.0
-    st = natural.SceneSettings(num_objects=(10, 14), noise=0.0)
-    plain = natural.render_natural(seed, H, W, D, dataclasses.replace(st, plain_background=1.0))
-    prng = np.random.default_rng([seed, 41])
-    assert prng.uniform() < 1.0
-    keep = int(prng.integers(natural.PLAIN_OBJECTS[0], natural.PLAIN_OBJECTS[1] + 1))
-    layers = natural.scene_layers(np.random.default_rng([seed, 31]), H, W, D, st)
-    assert len(layers) > 1 + keep
-    tex = layers[0].texture
-    wall = natural.plain_wall(prng, tex)
-    r = np.random.default_rng([seed, 41])
-    r.uniform(), r.integers(natural.PLAIN_OBJECTS[0], natural.PLAIN_OBJECTS[1] + 1)
-    contrast = np.exp(r.uniform(np.log(0.02), np.log(0.3)))
-    gx, gy = r.uniform(-0.3, 0.3, 2)
-    h, w = tex.shape[:2]
-    u = np.arange(w) / (w - 1) - 0.5
-    v = np.arange(h) / (h - 1) - 0.5
-    mean = tex.mean(axis=(0, 1))
-    expect = (mean + contrast * (tex - mean)) * (1 + gx * u[None, :, None] + gy * v[:, None, None])
-    np.testing.assert_allclose(wall, np.clip(expect, 0, 255), rtol=1e-5, atol=1e-3)
-    layers = layers[:1 + keep]
-    layers[0].texture = wall
-    out = natural.render_layers(layers, H, W)
-    for k in ("disp", "noc"):
-        np.testing.assert_array_equal(plain[k], out[k])
-    np.testing.assert_array_equal(plain["left"], np.clip(np.round(out["left"]), 0, 255))
-    assert (out["layer_left"] == 0).mean() > 0.3  # the wall shows between a few objects
-    # p = 0 draws nothing from the stream; outdoor scenes are left as they are
-    np.testing.assert_array_equal(natural.render_natural(seed, H, W, D, st)["left"],
-                                  natural.render_natural(seed, H, W, D, dataclasses.replace(
-                                      st, plain_background=0.0))["left"])
-    road = dataclasses.replace(st, family="outdoor", num_objects=(6, 10))
-    np.testing.assert_array_equal(
-        natural.render_natural(seed, H, W, D, road)["left"],
-        natural.render_natural(seed, H, W, D, dataclasses.replace(road, plain_background=1.0))["left"])
-    with pytest.raises(ValueError, match="plain_background"):
-        natural.SceneSettings(plain_background=-0.1)
-    # plain_objects = 1: every kept object plain too, by the same closed form, drawn after
-    # the wall from its stream (so the wall is the one above)
-    both = natural.render_natural(seed, H, W, D, dataclasses.replace(
-        st, plain_background=1.0, plain_objects=1.0))
-    for lay in layers[1:]:
-        assert r.uniform() < 1.0
-        lay.texture = natural.plain_wall(r, lay.texture)
-    out = natural.render_layers(layers, H, W)
-    for k in ("disp", "noc"):
-        np.testing.assert_array_equal(both[k], out[k])
-    np.testing.assert_array_equal(both["left"], np.clip(np.round(out["left"]), 0, 255))
-
-
 def test_natural_dataset_switches_and_errors():
     ds = natural.NaturalStereo(size=4, height=48, width=96, max_disp=32.0, seed=2,
                                settings=natural.SceneSettings(num_objects=(2, 4)), mix=0.5)
@@ -244,12 +189,9 @@ def test_natural_dataset_switches_and_errors():
     cfg = small.get_config()
     cfg.data.train, cfg.data.natural_size, cfg.data.natural_family = "natural", 3, "single_image"
     cfg.data.natural_specular = 0.25
-    cfg.data.natural_plain_background = 0.5
-    cfg.data.natural_plain_objects = 0.25
     src = train_loop.build_source(cfg, "train")
     assert len(src) == 3 and src.settings.family == "single_image"
-    assert src.settings.specular == 0.25 and src.settings.plain_background == 0.5
-    assert src.settings.plain_objects == 0.25
+    assert src.settings.specular == 0.25
     cfg.data.natural_family = "cars"
     with pytest.raises(ValueError, match="config.data.natural_"):
         train_loop.build_source(cfg, "train")
@@ -404,9 +346,8 @@ def test_the_real_set_is_found_beside_the_repository(monkeypatch):
 
 
 def test_the_outdoor_held_out_set_is_outdoor_and_of_an_unseen_seed():
-    """heldout's "outdoor" and "indoor" sets: only when asked for, driving scenes at the
-    KITTI-like size and object scenes, pairs no training or validation source of the config
-    can draw."""
+    """heldout's "outdoor" set: only when asked for, driving scenes at the KITTI-like size,
+    and pairs no training or validation source of the config can draw."""
     from configs import small_outdoor
     from stereodiff_jax.evaluation import heldout
     from stereodiff_jax.train.loop import build_source
@@ -422,13 +363,6 @@ def test_the_outdoor_held_out_set_is_outdoor_and_of_an_unseen_seed():
     assert s["left"].shape[:2] == heldout.OUTDOOR_HW and "outdoor" in s["id"]
     seeds = {build_source(config, w).seed for w in ("train", "val")}
     assert src.seed not in seeds and src.outdoor == 0.0 and src.mix == 0.0
-    # "indoor" and "indoor_plain": object scenes of another unseen seed, without and with walls
-    rooms = heldout.held_out_sources(config, 1, with_indoor=True)
-    assert "outdoor" not in rooms and "indoor" not in both
-    bare, walled = rooms["indoor"], rooms["indoor_plain"]
-    assert bare.seed == walled.seed and bare.seed not in seeds | {src.seed}
-    assert (bare.settings.family, bare.settings.plain_background) == ("objects", 0.0)
-    assert walled.settings.plain_background == 1.0 and bare.outdoor == bare.mix == 0.0
 
 
 @pytest.mark.parametrize("name", ["small_real", "small_outdoor", "small_outdoor2",

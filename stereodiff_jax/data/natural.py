@@ -20,12 +20,6 @@ Three scene families, all rendered by one exact layered renderer (`render_layers
   on the road and on things that sit at their own disparity, not the surface's
   (`specular_highlights`).
 
-In "objects" and "single_image" scenes, `plain_background` makes the background surface a
-plain wall (`plain_wall`): its photograph's contrast cut to 2-30 % and a gentle shading
-ramp across it, so that little or nothing on it can be matched, with only the first 2-8 of
-the scene's objects kept in front of it, as in an indoor photograph of a few things before
-a wall. Its disparity is still the surface's, below every object's.
-
 The photographs are the ones scikit-image and matplotlib install (`PHOTOS`): never the
 Middlebury Motorcycle pair scikit-image also ships, nor anything of the evaluation sets.
 
@@ -435,12 +429,6 @@ class SceneSettings:
         own, so the scene is otherwise the one rendered without them.
       photos: a folder of photographs to cut textures from instead of the bundled ones
         (every image file under it; "" = the bundled ones).
-      plain_background: "objects" and "single_image" only: the probability that the
-        background is a plain wall (`plain_wall`) with only the first PLAIN_OBJECTS objects
-        kept, drawn from a random stream of its own, so the scene is otherwise the one
-        rendered without it (the same surfaces, fewer of them).
-      plain_objects: with a plain wall, the probability that each kept object is plain too
-        (`plain_wall` on its texture), from the wall's stream.
     """
 
     family: str = "objects"
@@ -453,8 +441,6 @@ class SceneSettings:
     gain_diff: float = 0.08
     specular: float = 0.0
     photos: str = ""
-    plain_background: float = 0.0
-    plain_objects: float = 0.0
 
     def __post_init__(self):
         if self.photos:
@@ -472,8 +458,7 @@ class SceneSettings:
         if not 0 < e0 <= e1 or not 0.0 <= float(self.gain_diff) < 1.0:
             raise ValueError(f"exposure {self.exposure} must satisfy 0 < min <= max and "
                              f"gain_diff {self.gain_diff} lie in [0, 1)")
-        for name in ("curved", "low_contrast", "specular", "plain_background",
-                     "plain_objects"):
+        for name in ("curved", "low_contrast", "specular"):
             if not 0.0 <= float(getattr(self, name)) <= 1.0:
                 raise ValueError(f"{name} = {getattr(self, name)} is a probability in [0, 1]")
 
@@ -716,40 +701,12 @@ def specular_highlights(rng: np.random.Generator, disp: np.ndarray, layer_left: 
     return add[0], add[1], spots
 
 
-PLAIN_OBJECTS = (2, 8)  # objects kept in front of a plain wall (the first drawn)
-
-
-def plain_wall(rng: np.random.Generator, texture: np.ndarray) -> np.ndarray:
-    """A plain wall from a texture [h, w, 3]: its contrast about the mean colour times
-    U_log(0.02, 0.3) (at the lower end the photograph sinks under the sensor noise) and a
-    linear shading ramp, 1 + g_x u + g_y v with g U(-0.3, 0.3) over the normalised
-    coordinates u, v in [-0.5, 0.5], as a wall lit from one side. The ramp is on the surface,
-    so both views see it where the surface is (an exact scene stays exact)."""
-    h, w = texture.shape[:2]
-    mean = texture.mean(axis=(0, 1), keepdims=True)
-    contrast = np.float32(np.exp(rng.uniform(np.log(0.02), np.log(0.3))))
-    gx, gy = (float(v) for v in rng.uniform(-0.3, 0.3, 2))
-    u = (np.arange(w, dtype=np.float32) / max(w - 1, 1) - 0.5)[None, :]
-    v = (np.arange(h, dtype=np.float32) / max(h - 1, 1) - 0.5)[:, None]
-    ramp = (1.0 + gx * u + gy * v).astype(np.float32)[..., None]
-    return np.clip((mean + contrast * (texture - mean)) * ramp, 0, 255).astype(np.float32)
-
-
 def render_natural(seed: int, height: int, width: int, max_disp: float,
                    settings: SceneSettings = SceneSettings()) -> dict:
     """One natural scene: dict(left, right uint8 [H, W, 3], disp float32 [H, W], valid (all
     True), noc bool [H, W])."""
     rng = np.random.default_rng([seed, 31])
     layers = scene_layers(rng, height, width, float(max_disp), settings)
-    if settings.family != "outdoor" and settings.plain_background > 0:
-        prng = np.random.default_rng([seed, 41])  # its own stream: the scene is unchanged
-        if prng.uniform() < settings.plain_background:  # and a few objects in front of it
-            keep = int(prng.integers(PLAIN_OBJECTS[0], PLAIN_OBJECTS[1] + 1))
-            layers = layers[:1 + keep]
-            layers[0].texture = plain_wall(prng, layers[0].texture)
-            for lay in layers[1:]:
-                if settings.plain_objects > 0 and prng.uniform() < settings.plain_objects:
-                    lay.texture = plain_wall(prng, lay.texture)
     out = render_layers(layers, height, width)
     gains = (1.0, 1.0)
     if settings.family == "outdoor" and settings.specular > 0:

@@ -17,12 +17,7 @@ Used by the learning curves (benchmarks/learning_curve.py) and the ablation runn
     models apart;
   - `outdoor_specular` (with `outdoor`): the same scenes with specular highlights
     (`natural.specular_highlights`, every scene; each is its `outdoor` scene plus the
-    spots): how far a model follows a highlight's own disparity;
-  - `indoor` (only when asked for, `with_indoor`): scenes of the natural generator's
-    "objects" family with a seed no config trains or validates on (synthetic_seed +
-    INDOOR_SEED_OFFSET), at INDOOR_HW;
-  - `indoor_plain` (with `indoor`): the same scenes with a plain wall behind the first few of
-    their objects (`natural.plain_wall`, every scene): what an unmatchable background costs.
+    spots): how far a model follows a highlight's own disparity.
 """
 
 from __future__ import annotations
@@ -35,18 +30,15 @@ REAL_ROOT = os.environ.get("STEREODIFF_REAL_ROOT") or os.path.join(
 RESCALED = ("real",)
 OUTDOOR_SEED_OFFSET = 101  # training uses synthetic_seed, validation synthetic_seed + 1
 OUTDOOR_HW = (192, 640)  # sources scored with the rescaling protocol, as means over pairs
-INDOOR_SEED_OFFSET = 103
-INDOOR_HW = (240, 320)
 
 METRICS = ("epe", "bad_3px", "d1")
 REGIONS = ("all", "edge", "non_edge")
 
 
 def held_out_sources(config, pairs: int, with_real: bool = False,
-                     with_outdoor: bool = False, with_indoor: bool = False) -> dict:
+                     with_outdoor: bool = False) -> dict:
     """{name: source}; `with_real` adds "real" when its folder exists, `with_outdoor` adds
-    "outdoor" and "outdoor_specular", `with_indoor` "indoor" and "indoor_plain" (`pairs`
-    scenes each)."""
+    "outdoor" and "outdoor_specular" (`pairs` scenes each)."""
     from stereodiff_jax.data.datasets import BundledMiddlebury
     from stereodiff_jax.data.synthetic import SyntheticStereo
     from stereodiff_jax.data.synthetic_planes import PlanesStereo
@@ -77,19 +69,6 @@ def held_out_sources(config, pairs: int, with_real: bool = False,
                                        "natural_max_disp_range", (0.3, 0.95)))))
         out["outdoor_specular"] = dataclasses.replace(
             out["outdoor"], settings=dataclasses.replace(out["outdoor"].settings, specular=1.0))
-    if with_indoor:
-        import dataclasses
-
-        from stereodiff_jax.data.natural import NaturalStereo, SceneSettings
-
-        out["indoor"] = NaturalStereo(
-            size=pairs, height=INDOOR_HW[0], width=INDOOR_HW[1], max_disp=D,
-            seed=int(config.data.synthetic_seed) + INDOOR_SEED_OFFSET,
-            settings=SceneSettings(max_disp_range=tuple(config.data.get(
-                "natural_max_disp_range", (0.3, 0.95)))))
-        out["indoor_plain"] = dataclasses.replace(
-            out["indoor"],
-            settings=dataclasses.replace(out["indoor"].settings, plain_background=1.0))
     return out
 
 

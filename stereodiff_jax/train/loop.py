@@ -76,8 +76,6 @@ def build_source(config: ml_collections.ConfigDict, which: str = "train"):
                 family=str(d.get("natural_family", "objects")),
                 max_disp_range=tuple(d.get("natural_max_disp_range", (0.3, 0.95))),
                 specular=float(d.get("natural_specular", 0.0)),
-                plain_background=float(d.get("natural_plain_background", 0.0)),
-                plain_objects=float(d.get("natural_plain_objects", 0.0)),
                 photos=str(d.get("photos", "") or ""))
             if settings.photos:  # read them here, so a bad file stops the run before it starts
                 photo_bank(settings.photos)
