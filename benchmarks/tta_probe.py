@@ -55,7 +55,7 @@ def probe_pair(sample, variables, config, steps, shifts) -> dict:
         py, px = int(round(dy / scale)), int(round(dx / scale))  # at the pair's own size
         p = run(_pad_top_left(sample["left"], py, px), _pad_top_left(sample["right"], py, px))
         maps.append((p.refined[py:, px:], p.initial[py:, px:]))
-        rows[f"shift {dy}, {dx}"] = (maps[-1][0], maps[-1][1])
+        rows[f"shift {dy}, {dx}"] = maps[-1]
     own = maps[0]  # shifts start at (0, 0): the pair as scored
     flip = run(np.ascontiguousarray(sample["left"][::-1]),
                np.ascontiguousarray(sample["right"][::-1]))
@@ -103,8 +103,11 @@ def main(argv=None):
     ap.add_argument("--shifts", default="0:0,2:2,1:3,3:1",
                     help="(rows:columns) shifts at the predicted size; the first must be 0:0")
     args = ap.parse_args(argv)
-    shifts = [tuple(int(v) for v in s.split(":")) for s in args.shifts.split(",")]
-    if shifts[0] != (0, 0) or any(len(s) != 2 or min(s) < 0 for s in shifts):
+    try:
+        shifts = [tuple(int(v) for v in s.split(":")) for s in args.shifts.split(",")]
+    except ValueError:
+        shifts = []
+    if not shifts or shifts[0] != (0, 0) or any(len(s) != 2 or min(s) < 0 for s in shifts):
         ap.error(f"--shifts {args.shifts}: pairs rows:columns >= 0, the first 0:0")
     run_pair_probe(args, lambda sample, variables, config: probe_pair(
         sample, variables, config, args.steps, shifts), format_md)
