@@ -49,7 +49,8 @@ def test_the_initialisers_level_draws_the_default_levels_values_bit_for_bit():
     initialiser compile) against XLA's default -O3, on a program of the initialisers the
     network's modules use (truncated normal through erf_inv, normal, uniform variance
     scaling; `benchmarks/compile_effort.py` compares the whole state, max diff 0). Both are
-    compiled here explicitly: the suite itself compiles with most optimisations off."""
+    compiled here explicitly, with the tools' kernel emitters: the suite itself compiles with
+    most optimisations off and the older emitters (conftest.py), which take minutes at -O3."""
     from stereodiff_jax.runtime import xla_flags
 
     inits = [jax.nn.initializers.lecun_normal(), jax.nn.initializers.normal(0.02),
@@ -62,8 +63,9 @@ def test_the_initialisers_level_draws_the_default_levels_values_bit_for_bit():
                 for j, s in enumerate(shapes)]
 
     lowered = jax.jit(draw).lower(jax.random.PRNGKey(3))
-    default = lowered.compile(compiler_options={"xla_backend_optimization_level": 3})
-    cheap = lowered.compile(compiler_options=xla_flags.INITIALISER_OPTIONS)
+    tools = {"xla_cpu_use_fusion_emitters": True}
+    default = lowered.compile(compiler_options={**tools, "xla_backend_optimization_level": 3})
+    cheap = lowered.compile(compiler_options={**tools, **xla_flags.INITIALISER_OPTIONS})
     for x, y in zip(default(jax.random.PRNGKey(3)), cheap(jax.random.PRNGKey(3))):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
