@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import pytest
 
-from conftest import MACHINERY, lean_smoke_config
+from conftest import MACHINERY, smoke_config_with
 from stereodiff_jax.train import memory
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -28,16 +28,17 @@ def test_largest_op_bytes_counts_inputs_and_outputs_of_the_biggest_equation():
 
 @pytest.fixture(scope="module")
 def table():
-    # the estimate's parts do not depend on the pyramid: the lean config (conftest.py)
-    return {r["setting"]: r for r in memory.settings_table(lean_smoke_config(), 1, 64, 128,
-                                                           flops=False)}
+    # the estimate's parts do not depend on the network's modules: conftest.MACHINERY's
+    # config, the smallest trace (four settings, each a traced backward pass)
+    return {r["setting"]: r for r in memory.settings_table(smoke_config_with(MACHINERY), 1, 64,
+                                                           128, flops=False)}
 
 
 def test_estimate_state_is_parameters_gradients_adam_and_ema(table):
     from stereodiff_jax.train import step as step_lib
     from stereodiff_jax.models.stereodiffuer import count_params
 
-    c = lean_smoke_config()
+    c = smoke_config_with(MACHINERY)
     st = jax.eval_shape(lambda k: step_lib.create_train_state(c, k), jax.random.PRNGKey(0))
     n = count_params(st.params)
     # params + grads + Adam mu, nu + EMA, float32; the batch: 2 uint8 images, disp, valid
