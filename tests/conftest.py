@@ -25,8 +25,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from stereodiff_jax.runtime import configure_cpu  # noqa: E402
 
 # XLA:CPU's older kernel emitters compile the unoptimised programs of the tests in about half
-# the time of its MLIR fusion emitters (the smoke config's training step 19-20 s against
-# 35-43 s, the same loss bit for bit; docs/testing.md). With optimisations on, what the tools
+# the time of its MLIR fusion emitters (the smoke config's training step 22-23 s against
+# 37-38 s, the same loss; docs/testing.md). With optimisations on, what the tools
 # run, they are the slower ones (267 s against 55 s for the small config's step), so this is
 # the tests' choice only. In XLA_FLAGS, so the tests' subprocesses inherit it with the cache.
 if "--xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):

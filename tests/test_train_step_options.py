@@ -50,7 +50,8 @@ def test_the_initialisers_level_draws_the_default_levels_values_bit_for_bit():
     network's modules use (truncated normal through erf_inv, normal, uniform variance
     scaling; `benchmarks/compile_effort.py` compares the whole state, max diff 0). Both are
     compiled here explicitly, with the tools' kernel emitters: the suite itself compiles with
-    most optimisations off and the older emitters (conftest.py), which take minutes at -O3."""
+    most optimisations off and the older emitters (conftest.py), which took 86 s here at -O2
+    and -O3 against 13 s."""
     from stereodiff_jax.runtime import xla_flags
 
     inits = [jax.nn.initializers.lecun_normal(), jax.nn.initializers.normal(0.02),
