@@ -74,3 +74,30 @@ def run_pair_probe(args, probe, format_md, check_config=None) -> list:
                              "pairs": results}, md)
     print(md)
     return results
+
+
+def add_step_arguments(ap, *, default_config: str) -> None:
+    """The arguments of the scripts that build one config's training step: the config, `--crop`,
+    `--batch` and `--test_flags`; `step_run` reads them."""
+    ap.add_argument("config", nargs="?", default=default_config)
+    ap.add_argument("--crop", default="", help="H,W instead of the config's crop")
+    ap.add_argument("--batch", type=int, default=0, help="instead of the config's batch")
+    ap.add_argument("--test_flags", action="store_true",
+                    help="compile with jax_disable_most_optimizations, as the tests do")
+
+
+def step_run(args):
+    """The parsed run (`config.parse_run`) of `add_step_arguments`' arguments, after
+    `--test_flags` has switched XLA's optimisations off."""
+    import jax
+
+    from stereodiff_jax.config import load_config, parse_run
+
+    if args.test_flags:
+        jax.config.update("jax_disable_most_optimizations", True)
+    config = load_config(args.config)
+    if args.crop:
+        config.train.crop_size = tuple(int(v) for v in args.crop.split(","))
+    if args.batch:
+        config.train.batch_size = args.batch
+    return parse_run(config)

@@ -26,6 +26,8 @@ import time
 _REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, _REPO)
 
+from _common import add_step_arguments, step_run  # noqa: E402
+
 
 def per_array_step(state, batch, key, *, settings):
     """The training step with the optimiser state per parameter array."""
@@ -53,13 +55,9 @@ def per_array_step(state, batch, key, *, settings):
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("config", nargs="?", default=os.path.join(_REPO, "configs", "small_natural.py"))
-    ap.add_argument("--crop", default="", help="H,W instead of the config's crop")
-    ap.add_argument("--batch", type=int, default=0, help="instead of the config's batch")
+    add_step_arguments(ap, default_config=os.path.join(_REPO, "configs", "small_natural.py"))
     ap.add_argument("--rounds", type=int, default=4)
     ap.add_argument("--steps", type=int, default=8, help="steps a round")
-    ap.add_argument("--test_flags", action="store_true",
-                    help="compile with jax_disable_most_optimizations, as the tests do")
     args = ap.parse_args(argv)
 
     import functools
@@ -67,17 +65,9 @@ def main(argv=None) -> None:
     import jax
     import numpy as np
 
-    if args.test_flags:
-        jax.config.update("jax_disable_most_optimizations", True)
-    from stereodiff_jax.config import load_config, parse_run
     from stereodiff_jax.train import step as step_lib
 
-    config = load_config(args.config)
-    if args.crop:
-        config.train.crop_size = tuple(int(v) for v in args.crop.split(","))
-    if args.batch:
-        config.train.batch_size = args.batch
-    run = parse_run(config)
+    run = step_run(args)
     h, w = run.loop.crop_size
     B = run.loop.batch_size
     rng = np.random.default_rng(0)

@@ -29,6 +29,7 @@ import sys
 _REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, _REPO)
 
+from _common import add_step_arguments, step_run  # noqa: E402
 from stereodiff_jax.runtime import configure_cpu  # noqa: E402
 
 OPTIONS = {"default": {}, "effort-1": {"exec_time_optimization_effort": -1.0},
@@ -47,11 +48,7 @@ def _names(text: str) -> list:
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("config", nargs="?", default=os.path.join(_REPO, "configs", "small_natural.py"))
-    ap.add_argument("--crop", default="", help="H,W instead of the config's crop")
-    ap.add_argument("--batch", type=int, default=0, help="instead of the config's batch")
-    ap.add_argument("--test_flags", action="store_true",
-                    help="compile with jax_disable_most_optimizations, as the tests do")
+    add_step_arguments(ap, default_config=os.path.join(_REPO, "configs", "small_natural.py"))
     ap.add_argument("--options", type=_names, default=list(OPTIONS),
                     help="comma-separated, from: " + ", ".join(OPTIONS))
     ap.add_argument("--rounds", type=int, default=1, help="compiles of each option, alternating")
@@ -62,19 +59,11 @@ def main(argv=None) -> None:
     import jax
     import jax.numpy as jnp
 
-    if args.test_flags:
-        jax.config.update("jax_disable_most_optimizations", True)
     from _common import random_train_batch
 
-    from stereodiff_jax.config import load_config, parse_run
     from stereodiff_jax.train import step as step_lib
 
-    config = load_config(args.config)
-    if args.crop:
-        config.train.crop_size = tuple(int(v) for v in args.crop.split(","))
-    if args.batch:
-        config.train.batch_size = args.batch
-    run = parse_run(config)
+    run = step_run(args)
     key = jax.random.PRNGKey(0)
     batch = random_train_batch(run, 50)
     state = step_lib.create_train_state(run, key)
