@@ -6,7 +6,7 @@ optimisation level.
 
 XLA:CPU hands each program's fusions to LLVM at `xla_backend_optimization_level` (3, LLVM's
 -O3, by default). This compiles, in one process, the three programs a run of the config
-compiles first: the training state's initialiser (`train.step.lower_train_state`), the
+compiles first: the network's initialiser (`models.stereodiffuer.model_init_fn`), the
 training step (as the loop jits it) and a 4-step `predict` at --predict_hw, once per level.
 Each program then runs from the same inputs at every level, alternating over --rounds
 rounds; the table gives the compile seconds, the median run seconds and the largest
@@ -57,6 +57,7 @@ def main(argv=None):
 
     from stereodiff_jax import inference
     from stereodiff_jax.config import SamplerSettings, load_config, parse_run
+    from stereodiff_jax.models.stereodiffuer import model_init_fn
     from stereodiff_jax.train import step as step_lib
 
     config = load_config(args.config)
@@ -81,8 +82,8 @@ def main(argv=None):
         return jax.tree_util.tree_map(jnp.copy, tree)
 
     programs = {
-        "state initialiser": (lambda: step_lib.lower_train_state(run, key),
-                              lambda exe: exe(key)),
+        "network initialiser": (lambda: jax.jit(model_init_fn(run.model, *run.loop.crop_size))
+                                .lower(key), lambda exe: exe(key)),
         "training step": (lambda: step_lib.jit_train_step(run.step).lower(state0, batch, key),
                           lambda exe: exe(copy(state0), batch, key)),
         f"predict {ph} x {pw}, 4 steps": (

@@ -1,6 +1,6 @@
 """The ablation switches of the paper's tables: attention modules against NumPy versions of their
-papers' equations, the pyramid switch's scales and loss terms, and every switch tracing
-a full training step."""
+papers' equations (and their gradients), the pyramid switch's scales and loss terms, every
+switch tracing the training loss, and one combination of switches taking a real step."""
 
 import jax
 import jax.numpy as jnp
@@ -37,8 +37,21 @@ def _randomised(module, f):
     keys = jax.random.split(jax.random.PRNGKey(1), len(leaves))
     leaves = [0.3 * jax.random.normal(k, x.shape) for k, x in zip(keys, leaves)]
     v = jax.tree_util.tree_unflatten(tree, leaves)
+    _assert_differentiable(module, v, f)
     return v, np.asarray(module.apply(v, f), np.float64), jax.tree_util.tree_map(np.asarray, v)[
         "params"]
+
+
+def _assert_differentiable(module, v, f):
+    """The module's backward pass: finite gradients that reach the input and every
+    parameter (what a training step of the switch that selects it needs; the switches'
+    whole-network test below traces the loss's forward pass only)."""
+    gv, gf = jax.jit(jax.grad(lambda v, f: jnp.sum(jnp.sin(module.apply(v, f))),
+                              argnums=(0, 1)))(v, f)
+    assert np.isfinite(np.asarray(gf)).all() and np.abs(np.asarray(gf)).max() > 0
+    for path, g in jax.tree_util.tree_leaves_with_path(gv):
+        g = np.asarray(g)
+        assert np.isfinite(g).all() and np.abs(g).max() > 0, jax.tree_util.keystr(path)
 
 
 F = jax.random.normal(jax.random.PRNGKey(5), (2, 6, 10, 32))
@@ -117,20 +130,29 @@ def _abstract_batch(c):
             "valid": jax.ShapeDtypeStruct((1, h, w), jnp.bool_)}
 
 
-def _abstract_step(c):
-    settings = step_lib.StepSettings.from_config(c)
-    return settings, jax.eval_shape(lambda s, b: step_lib.train_step(
-        s, b, jax.random.PRNGKey(0), settings=settings), _abstract_state(c), _abstract_batch(c))
+def _abstract_loss_metrics(c, settings):
+    """The training loss's metrics, traced on shapes (its forward pass: a fifth of tracing
+    the whole step, 2.4 s against 11.9 s for the smoke config)."""
+    state = _abstract_state(c)
+    _, (metrics, _) = jax.eval_shape(lambda p, st, b: step_lib.compute_loss(
+        p, st, b, jax.random.PRNGKey(0), settings), state.params, state.batch_stats,
+        _abstract_batch(c))
+    return state, metrics
 
 
+# Each switch's backward pass is checked where it adds code: the attention modules' gradients
+# above, and real training steps of the smoke network with SAP (test_model.py's fit), of the
+# CNN refiner with SE (test_train_step_options.py), of ConvGRU with the non-local block on two
+# scales (below) and of one scale without SAP or cross-attention (MACHINERY, the loop's tests).
+# The other switches only leave modules out.
 @pytest.mark.parametrize("field,value", [("attention", a) for a in am.ATTENTIONS]
                          + [("refinement", r) for r in ("none", "cnn", "convgru")]
                          + [("scales", 1), ("scales", 2), ("condition", "dini_only"),
                             ("use_ssb", False), ("use_csb", False)])
-def test_every_switch_traces_a_training_step(field, value):
+def test_every_switch_traces_the_training_loss(field, value):
     c = load_config("configs/smoke.py")
     c.model[field] = value
-    settings, (state, metrics) = _abstract_step(c)
+    state, metrics = _abstract_loss_metrics(c, step_lib.StepSettings.from_config(c))
     names = set(state.params)
     K = c.model.scales
     assert {f"gamma{k}" for k in range(K)} <= names and f"gamma{K}" not in names
@@ -154,10 +176,8 @@ def test_pyramid_switch_reindexes_the_loss_from_the_finest(scales, refine, expec
     c.diffusion.train_refine_scales = refine
     s = step_lib.StepSettings.from_config(c)
     assert s.refine_scales == expect_scales and s.loss_weights == expect_weights
-    # the loss's forward pass names the terms; every switch's backward is traced above
-    state = _abstract_state(c)
-    _, (metrics, _) = jax.eval_shape(lambda p, st, b: step_lib.compute_loss(
-        p, st, b, jax.random.PRNGKey(0), s), state.params, state.batch_stats, _abstract_batch(c))
+    # the loss's forward pass names the terms
+    _, metrics = _abstract_loss_metrics(c, s)
     assert {k for k in metrics if k.startswith("ref_")} == {f"ref_{k}" for k in expect_scales}
 
 

@@ -12,6 +12,7 @@ the training step use. Both are methods of one module so they share one variable
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, Mapping, Optional
 
 import flax.linen as nn
@@ -364,6 +365,28 @@ def _init_inputs(cfg: ModelConfig, height: int, width: int, batch: int):
 def init_model_variables(cfg: ModelConfig, key: jax.Array, height: int, width: int,
                          batch: int = 1) -> dict:
     """Initialises every variable (stereo part, SAP, attention, U-Net) at the given size."""
+    return flax.core.unfreeze(model_initialiser(cfg, height, width, batch)(key))
+
+
+@functools.lru_cache(maxsize=32)
+def _jit_model_initialiser(cfg: ModelConfig, height: int, width: int, batch: int,
+                           options: tuple):
+    return xla_flags.jit_initialiser(model_init_fn(cfg, height, width, batch))
+
+
+def model_initialiser(cfg: ModelConfig, height: int, width: int, batch: int = 1):
+    """The jitted initialiser `key -> variables` of one network at one input size, kept for
+    the process: a second state of the same network (another run's optimiser settings, a
+    fresh module of `init_fresh`, an evaluation beside a run) neither traces nor compiles it
+    again. Its program holds only the initialisers, the same whatever the input size, so the
+    persistent compilation cache shares it across crop sizes and batches too."""
+    options = tuple(sorted((xla_flags.initialiser_options() or {}).items()))
+    return _jit_model_initialiser(cfg, height, width, batch, options)
+
+
+def model_init_fn(cfg: ModelConfig, height: int, width: int, batch: int = 1):
+    """The initialiser `key -> variables` as a plain function (to jit or lower with other
+    options: `benchmarks/compile_effort.py`)."""
     # Remat changes what the backward pass keeps, not the variables: initialised without it,
     # the values are the same, and the initialiser is one program (one compile, one cache
     # entry) whether a run uses remat or not.
@@ -373,8 +396,11 @@ def init_model_variables(cfg: ModelConfig, key: jax.Array, height: int, width: i
     # same values as `init` (same random streams), a quarter of its compile (smoke config:
     # 3.6 s against 12.4 s). Compiled, because the initialisers op by op take tens of seconds,
     # at the initialisers' optimisation level (runtime.xla_flags.INITIALISER_OPTIONS).
-    init = lambda k: model.lazy_init(k, left, right, method=StereoDiffuer.init_all)  # noqa: E731
-    return flax.core.unfreeze(xla_flags.run_initialiser(init, key))
+
+    def initialise(key):
+        return model.lazy_init(key, left, right, method=StereoDiffuer.init_all)
+
+    return initialise
 
 
 def abstract_variables(cfg: ModelConfig, height: int = 256, width: int = 512, batch: int = 1):

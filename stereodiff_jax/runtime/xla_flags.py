@@ -65,22 +65,20 @@ def _backend_exists() -> bool:
 INITIALISER_OPTIONS = {"xla_backend_optimization_level": 2}
 
 
-def run_initialiser(fn, key):
-    """`jax.jit(fn)(key)`, compiled with `INITIALISER_OPTIONS` on the CPU backend; inside a
-    trace (`jax.eval_shape`, an outer jit) it is traced inline as before."""
-    import jax
-
-    jitted = jax.jit(fn)
-    if isinstance(key, jax.core.Tracer):
-        return jitted(key)
-    return compile_initialiser(jitted.lower(key))(key)
-
-
-def compile_initialiser(lowered):
-    """`lowered.compile()` with `INITIALISER_OPTIONS` when the default backend is CPU (and
-    `jax_disable_most_optimizations`, which the tests set, does not ask for less)."""
+def initialiser_options():
+    """The compile options of an initialiser's program: `INITIALISER_OPTIONS` on the CPU
+    backend, none elsewhere or under `jax_disable_most_optimizations` (the tests' setting,
+    which asks for less)."""
     import jax
 
     if jax.default_backend() != "cpu" or jax.config.read("jax_disable_most_optimizations"):
-        return lowered.compile()
-    return lowered.compile(compiler_options=INITIALISER_OPTIONS)
+        return None
+    return dict(INITIALISER_OPTIONS)
+
+
+def jit_initialiser(fn):
+    """`jax.jit(fn)` compiled with `initialiser_options()`. A call inside a trace
+    (`jax.eval_shape`, an outer jit) is traced into it as any nested jit."""
+    import jax
+
+    return jax.jit(fn, compiler_options=initialiser_options())

@@ -46,7 +46,6 @@ from stereodiff_jax.train.checkpoint import (
 )
 from stereodiff_jax.data import datasets, pipeline
 from stereodiff_jax.data.synthetic import SyntheticStereo, Variety
-from stereodiff_jax.runtime import xla_flags
 
 
 class TrainingDiverged(RuntimeError):
@@ -270,9 +269,10 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, progress: bool = T
     ckpt = Checkpointer(os.path.join(workdir, "checkpoints"),
                         max_to_keep=loop.keep_checkpoints)
 
-    initialiser = step_lib.lower_train_state(run, init_key)  # traced once, compiled if fresh
+    # The network's initialiser is traced here once; a fresh state below reuses the trace.
     abstract = jax.tree_util.tree_map(
-        lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=repl), initialiser.out_info)
+        lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=repl),
+        step_lib.abstract_train_state(run, init_key))
     data_state = None
     start = ckpt.latest_step()
     if start is not None:
@@ -281,7 +281,7 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, progress: bool = T
             print(f"resuming from {ckpt.directory}/{start}", flush=True)
     else:
         start = 0
-        state = jax.device_put(xla_flags.compile_initialiser(initialiser)(init_key), repl)
+        state = jax.device_put(step_lib.create_train_state(run, init_key), repl)
         if loop.init_from:
             fresh = loop.init_fresh
             variables, saved = restore_variables(loop.init_from)

@@ -23,7 +23,6 @@ from flax.training import train_state
 from jax.flatten_util import ravel_pytree
 
 from stereodiff_jax.diffusion import schedule as sched_lib
-from stereodiff_jax.runtime import xla_flags
 # StepSettings is defined with the other typed settings in config.py (read from here too).
 from stereodiff_jax.config import OptimizerSettings, StepSettings, parse_run
 from stereodiff_jax.train.losses import stereodiffuer_loss, training_valid_mask
@@ -118,32 +117,33 @@ def create_train_state(run, key: jax.Array) -> TrainState:
     """Initialises parameters at the run's crop size and the Adam state (`run`:
     RunSettings, or a config).
 
-    One compiled program: built op by op, the optimiser's zeros and the EMA's copies would
-    each compile a small program per parameter shape (about 100 for the smoke config: a
-    6-step run compiled 198 programs before, 93 after), at the initialisers' optimisation
-    level on CPU (`runtime.xla_flags.INITIALISER_OPTIONS`: the same state, a third of the
-    compile)."""
-    return xla_flags.run_initialiser(_state_builder(run), key)
-
-
-def lower_train_state(run, key: jax.Array) -> jax.stages.Lowered:
-    """`create_train_state`'s program, traced once: `.out_info` is the state's abstract value
-    (shapes and dtypes, what a restore needs) and `.compile()(key)` the state itself, so a
-    run that may resume or start fresh traces the network's initialiser only once (compile
-    it with `runtime.xla_flags.compile_initialiser`)."""
-    return jax.jit(_state_builder(run)).lower(key)
-
-
-def _state_builder(run):
+    Two compiled programs. The network's initialiser (`models.stereodiffuer.
+    model_initialiser`) is kept per network for the process and is the same program at every
+    crop size, so another state of the same network (other optimiser settings, a resumed or
+    evaluated run beside it) neither traces nor compiles it again; it is compiled at the
+    initialisers' optimisation level on CPU (`runtime.xla_flags.INITIALISER_OPTIONS`: the
+    same values, a third of the compile). The state around the variables (the optimiser's
+    zeros, the EMA's copy) is one small program: built op by op, they would each compile a
+    small program per parameter shape (about 100 for the smoke config)."""
     if isinstance(run, ml_collections.ConfigDict):
         run = parse_run(run)
-    cfg = run.model
     h, w = run.loop.crop_size
-    ema = run.step.ema_decay > 0
-    tx = make_optimizer(run.optimizer)
+    variables = init_model_variables(run.model, key, h, w)
+    return _state_assembler(run.model, run.optimizer, run.step.ema_decay > 0)(variables)
 
-    def build(key):
-        variables = init_model_variables(cfg, key, h, w)
+
+def abstract_train_state(run, key: jax.Array) -> TrainState:
+    """`create_train_state(run, key)` as ShapeDtypeStructs (what a restore needs), traced on
+    shapes; a fresh state afterwards reuses the trace of the network's initialiser."""
+    return jax.eval_shape(lambda k: create_train_state(run, k), key)
+
+
+@functools.lru_cache(maxsize=32)
+def _state_assembler(cfg, opt: OptimizerSettings, ema: bool):
+    tx = make_optimizer(opt)
+
+    @jax.jit
+    def assemble(variables):
         params = variables["params"]
         # A strong int32 step: a Python 0 is weakly typed, the step after an update is not,
         # and the jitted step would compile twice.
@@ -157,7 +157,7 @@ def _state_builder(run):
             ema_params=jax.tree_util.tree_map(jnp.copy, params) if ema else None,
         )
 
-    return build
+    return assemble
 
 
 def start_from(state: TrainState, variables: dict, fresh: tuple = ()) -> TrainState:
