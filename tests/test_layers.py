@@ -117,8 +117,8 @@ def test_batchnorm_matches_flax_values_statistics_and_gradients(train):
             y, upd = mod.apply({"params": p, "batch_stats": variables["batch_stats"]}, x,
                                mutable=["batch_stats"])
             return jnp.sum(y * jnp.cos(x)), (y, upd["batch_stats"])
-        (_, aux), grads = jax.value_and_grad(f, argnums=(0, 1), has_aux=True)(
-            variables["params"], x)
+        (_, aux), grads = jax.jit(jax.value_and_grad(f, argnums=(0, 1), has_aux=True))(
+            variables["params"], x)  # one program (op by op: about 45 small ones)
         return aux, grads
 
     (y0, st0), (gp0, gx0) = run(ref)
@@ -167,7 +167,8 @@ def test_groupnorm_matches_flax_values_and_gradients():
 
     def run(mod):
         f = lambda p, x: jnp.sum(mod.apply({"params": p}, x) * jnp.cos(x))
-        return mod.apply({"params": p}, x), jax.grad(f, argnums=(0, 1))(p, x)
+        # one program each (op by op: about 50 small ones)
+        return jax.jit(mod.apply)({"params": p}, x), jax.jit(jax.grad(f, argnums=(0, 1)))(p, x)
 
     y0, (gp0, gx0) = run(ref)
     y1, (gp1, gx1) = run(ours)

@@ -71,29 +71,31 @@ def test_upsampled_disparity_is_in_full_resolution_pixels():
 
 
 def test_guided_upsampling_keeps_a_depth_step_that_bilinear_ramps():
+    # one program per input shape (op by op: about 70 small ones)
+    guided = jax.jit(R.guided_upsample, static_argnums=(2,), static_argnames=("sigma_r",))
     # Low resolution (f = 4): two sample columns at 0 planes, two at 2 planes (8 px at full
     # resolution); the left image changes colour exactly where the depth steps (column 8).
     d = jnp.array([[[0.0, 0.0, 2.0, 2.0]] * 2])  # [1, 2, 4]
     img = jnp.where(jnp.arange(16)[None, None, :, None] < 8, -0.5, 0.5) * jnp.ones((1, 8, 16, 3))
-    g = R.guided_upsample(d, img, sigma_r=0.15)
+    g = guided(d, img, sigma_r=0.15)
     step = np.where(np.arange(16) < 8, 0.0, 8.0)
     np.testing.assert_allclose(g[0], np.broadcast_to(step, (8, 16)), atol=1e-3)
     bil = R.upsample_disparity(d, 8, 16)
     assert float(bil[0, 0, 7]) > 1.0 and float(bil[0, 0, 8]) < 7.0  # the ramp it replaces
     # a constant map stays constant (in full-resolution px) whatever the image
     noisy = jax.random.uniform(jax.random.PRNGKey(0), (1, 8, 16, 3), minval=-1, maxval=1)
-    np.testing.assert_allclose(R.guided_upsample(jnp.full((1, 2, 4), 3.0), noisy, 0.15), 12.0,
+    np.testing.assert_allclose(guided(jnp.full((1, 2, 4), 3.0), noisy, 0.15), 12.0,
                                atol=1e-4)
     # a pixel whose colour matches no sample falls back to the bilinear value (no NaN)
     odd = img.at[0, 3, 5].set(40.0)
-    got = R.guided_upsample(d, odd, sigma_r=0.15)
+    got = guided(d, odd, sigma_r=0.15)
     assert bool(jnp.all(jnp.isfinite(got)))
     assert float(got[0, 3, 5]) == pytest.approx(float(bil[0, 3, 5]), abs=1e-4)
     # the gradient reaches the disparities, not the image
-    gd, gi = jax.grad(lambda a, b: R.guided_upsample(a, b, 0.15).sum(), argnums=(0, 1))(d, img)
+    gd, gi = jax.grad(lambda a, b: guided(a, b, 0.15).sum(), argnums=(0, 1))(d, img)
     assert float(jnp.abs(gd).sum()) > 0 and float(jnp.abs(gi).sum()) == 0.0
     with pytest.raises(ValueError, match="one integer factor"):
-        R.guided_upsample(d, jnp.zeros((1, 8, 12, 3)), 0.15)
+        guided(d, jnp.zeros((1, 8, 12, 3)), 0.15)
 
 
 @pytest.mark.parametrize("B, h, w, f", [(2, 8, 16, 4), (1, 3, 5, 16), (2, 4, 6, 8)])
@@ -104,8 +106,9 @@ def test_guided_upsampling_block_form_equals_the_indexed_form(B, h, w, f):
     d = jax.random.uniform(key, (B, h, w)) * 16.0
     img = jax.random.uniform(jax.random.fold_in(key, 1), (B, h * f, w * f, 3), minval=-1,
                              maxval=1)
-    a = R._guided_indexed(d, img, 0.15, 2, 1.0)
-    b = R._guided_blocks(d, img, 0.15, 2, 1.0, f)
+    # each form as one program (op by op, each case compiled about 100 small ones: 7-19 s)
+    a = jax.jit(lambda d, i: R._guided_indexed(d, i, 0.15, 2, 1.0))(d, img)
+    b = jax.jit(lambda d, i: R._guided_blocks(d, i, 0.15, 2, 1.0, f))(d, img)
     np.testing.assert_allclose(a, b, atol=1e-4 * f, rtol=1e-5)
 
 
