@@ -71,6 +71,32 @@ def test_the_initialisers_level_draws_the_default_levels_values_bit_for_bit():
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
+def test_the_tools_initialiser_with_its_options_traces_alone_and_nested(monkeypatch):
+    """On the tools' CPU path the network's initialiser is a jit with compile options
+    (INITIALISER_OPTIONS), which JAX refuses inside another trace: the restore target
+    (`abstract_train_state`, its own top-level trace) and a state traced inside
+    `jax.eval_shape` (the memory estimate, a checkpoint's abstract state) must both work
+    and agree. The suite compiles without options (conftest.py), so they are put back here;
+    shapes only, nothing compiles."""
+    from conftest import MACHINERY, smoke_config_with
+    from stereodiff_jax.models import stereodiffuer
+    from stereodiff_jax.runtime import xla_flags
+
+    monkeypatch.setattr(xla_flags, "initialiser_options",
+                        lambda: dict(xla_flags.INITIALISER_OPTIONS))
+    c = smoke_config_with(MACHINERY)
+    key = jax.random.PRNGKey(0)
+    alone = step_lib.abstract_train_state(c, key)
+    nested = jax.eval_shape(lambda k: step_lib.create_train_state(c, k), key)
+    assert jax.tree_util.tree_structure(alone) == jax.tree_util.tree_structure(nested)
+    for a, b in zip(jax.tree_util.tree_leaves(alone), jax.tree_util.tree_leaves(nested)):
+        assert (a.shape, a.dtype) == (b.shape, b.dtype)
+    cfg = step_lib.parse_run(c).model
+    top = stereodiffuer.model_initialiser(cfg, 64, 64)
+    assert top is not stereodiffuer.model_initialiser(cfg, 64, 64, nested=True)
+    assert top is stereodiffuer.model_initialiser(cfg, 64, 64)  # kept for the process
+
+
 def test_init_from_starts_the_ema_at_the_loaded_weights(random_smoke_batch, lean_smoke):
     """train.init_from with an EMA: after a refinement-only step the EMA's stereo part is the
     loaded stereo part (up to rounding; an EMA left at the random initialisation mixed 10 % of it in

@@ -365,22 +365,36 @@ def _init_inputs(cfg: ModelConfig, height: int, width: int, batch: int):
 def init_model_variables(cfg: ModelConfig, key: jax.Array, height: int, width: int,
                          batch: int = 1) -> dict:
     """Initialises every variable (stereo part, SAP, attention, U-Net) at the given size."""
-    return flax.core.unfreeze(model_initialiser(cfg, height, width, batch)(key))
+    nested = isinstance(key, jax.core.Tracer)  # inside jax.eval_shape or an outer jit
+    return flax.core.unfreeze(model_initialiser(cfg, height, width, batch, nested=nested)(key))
+
+
+def init_model_variables_abstract(cfg: ModelConfig, key: jax.Array, height: int, width: int,
+                                  batch: int = 1) -> dict:
+    """`init_model_variables`' value as ShapeDtypeStructs, from the trace of the same program
+    (`model_initialiser(...).trace`), which a later `init_model_variables` call reuses."""
+    return flax.core.unfreeze(model_initialiser(cfg, height, width, batch).trace(key).out_info)
 
 
 @functools.lru_cache(maxsize=32)
 def _jit_model_initialiser(cfg: ModelConfig, height: int, width: int, batch: int,
                            options: tuple):
-    return xla_flags.jit_initialiser(model_init_fn(cfg, height, width, batch))
+    return jax.jit(model_init_fn(cfg, height, width, batch),
+                   compiler_options=dict(options) or None)
 
 
-def model_initialiser(cfg: ModelConfig, height: int, width: int, batch: int = 1):
+def model_initialiser(cfg: ModelConfig, height: int, width: int, batch: int = 1, *,
+                      nested: bool = False):
     """The jitted initialiser `key -> variables` of one network at one input size, kept for
     the process: a second state of the same network (another run's optimiser settings, a
     fresh module of `init_fresh`, an evaluation beside a run) neither traces nor compiles it
     again. Its program holds only the initialisers, the same whatever the input size, so the
-    persistent compilation cache shares it across crop sizes and batches too."""
-    options = tuple(sorted((xla_flags.initialiser_options() or {}).items()))
+    persistent compilation cache shares it across crop sizes and batches too.
+
+    `nested`: for a call inside a trace (`jax.eval_shape`, an outer jit), which JAX refuses
+    for a jit with compile options: the same function without them (on the tools' CPU path
+    they are `runtime.xla_flags.INITIALISER_OPTIONS`; in the tests none, so both are one)."""
+    options = () if nested else tuple(sorted((xla_flags.initialiser_options() or {}).items()))
     return _jit_model_initialiser(cfg, height, width, batch, options)
 
 

@@ -74,11 +74,3 @@ def initialiser_options():
     if jax.default_backend() != "cpu" or jax.config.read("jax_disable_most_optimizations"):
         return None
     return dict(INITIALISER_OPTIONS)
-
-
-def jit_initialiser(fn):
-    """`jax.jit(fn)` compiled with `initialiser_options()`. A call inside a trace
-    (`jax.eval_shape`, an outer jit) is traced into it as any nested jit."""
-    import jax
-
-    return jax.jit(fn, compiler_options=initialiser_options())

@@ -33,7 +33,11 @@ from stereodiff_jax.models.regression import (
     normalize_disparity,
     resize_map,
 )
-from stereodiff_jax.models.stereodiffuer import StereoDiffuer, init_model_variables
+from stereodiff_jax.models.stereodiffuer import (
+    StereoDiffuer,
+    init_model_variables,
+    init_model_variables_abstract,
+)
 
 
 class TrainState(train_state.TrainState):
@@ -133,9 +137,15 @@ def create_train_state(run, key: jax.Array) -> TrainState:
 
 
 def abstract_train_state(run, key: jax.Array) -> TrainState:
-    """`create_train_state(run, key)` as ShapeDtypeStructs (what a restore needs), traced on
-    shapes; a fresh state afterwards reuses the trace of the network's initialiser."""
-    return jax.eval_shape(lambda k: create_train_state(run, k), key)
+    """`create_train_state(run, key)` as ShapeDtypeStructs (what a restore needs). The
+    network's initialiser is traced as the top-level program `create_train_state` calls, so
+    a fresh state afterwards reuses that trace."""
+    if isinstance(run, ml_collections.ConfigDict):
+        run = parse_run(run)
+    h, w = run.loop.crop_size
+    variables = init_model_variables_abstract(run.model, key, h, w)
+    return jax.eval_shape(_state_assembler(run.model, run.optimizer, run.step.ema_decay > 0),
+                          variables)
 
 
 @functools.lru_cache(maxsize=32)
