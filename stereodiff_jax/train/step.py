@@ -129,23 +129,24 @@ def create_train_state(run, key: jax.Array) -> TrainState:
     same values, a third of the compile). The state around the variables (the optimiser's
     zeros, the EMA's copy) is one small program: built op by op, they would each compile a
     small program per parameter shape (about 100 for the smoke config)."""
-    if isinstance(run, ml_collections.ConfigDict):
-        run = parse_run(run)
-    h, w = run.loop.crop_size
-    variables = init_model_variables(run.model, key, h, w)
-    return _state_assembler(run.model, run.optimizer, run.step.ema_decay > 0)(variables)
+    run, (h, w), assemble = _state_parts(run)
+    return assemble(init_model_variables(run.model, key, h, w))
 
 
 def abstract_train_state(run, key: jax.Array) -> TrainState:
     """`create_train_state(run, key)` as ShapeDtypeStructs (what a restore needs). The
     network's initialiser is traced as the top-level program `create_train_state` calls, so
     a fresh state afterwards reuses that trace."""
+    run, (h, w), assemble = _state_parts(run)
+    return jax.eval_shape(assemble, init_model_variables_abstract(run.model, key, h, w))
+
+
+def _state_parts(run):
+    """(RunSettings, the crop size the network is initialised at, the state's assembler)."""
     if isinstance(run, ml_collections.ConfigDict):
         run = parse_run(run)
-    h, w = run.loop.crop_size
-    variables = init_model_variables_abstract(run.model, key, h, w)
-    return jax.eval_shape(_state_assembler(run.model, run.optimizer, run.step.ema_decay > 0),
-                          variables)
+    return (run, tuple(run.loop.crop_size),
+            _state_assembler(run.model, run.optimizer, run.step.ema_decay > 0))
 
 
 @functools.lru_cache(maxsize=32)
