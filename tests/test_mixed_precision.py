@@ -51,7 +51,7 @@ def _batches(n):
 def _curve(dtype):
     """STEPS steps of the lean config in `dtype` on the same batches and keys: (losses, state).
     The initialiser ignores compute dtype and remat, so both curves start from the same
-    values and the second one reads the first one's initialiser from the compilation cache."""
+    values and the second one reuses the first one's initialiser (traced and compiled once)."""
     c = _config(dtype, lean=True)
     settings = step_lib.StepSettings.from_config(c)
     state = step_lib.create_train_state(c, jax.random.PRNGKey(0))
@@ -91,6 +91,21 @@ def test_bfloat16_training_follows_the_float32_loss_curve(bfloat16_curve, float3
     assert rel.mean() < LOSS_MEAN_REL, rel
     # and it learns: the loss falls over the steps as float32's does
     assert bf16[-5:].mean() < bf16[:5].mean()
+
+
+def test_one_initialiser_for_every_compute_dtype_and_remat():
+    """The variables do not depend on the compute dtype or remat (the initialiser's StableHLO
+    of the smoke, small and default configs is the same with either: one-off check), so every
+    such setting gets the one initialiser, traced and compiled once."""
+    from stereodiff_jax.config import model_config
+    from stereodiff_jax.models.stereodiffuer import model_initialiser
+
+    inits = {model_initialiser(model_config(_config(dtype)), 64, 64, 1)
+             for dtype in ("float32", "bfloat16")}
+    c = _config("float32")
+    c.model.remat, c.model.remat_policy = True, "dots"
+    inits.add(model_initialiser(model_config(c), 64, 64, 1))
+    assert len(inits) == 1
 
 
 def test_bfloat16_runs_convolutions_in_bfloat16_and_the_sampler_in_float32():

@@ -395,16 +395,24 @@ def model_initialiser(cfg: ModelConfig, height: int, width: int, batch: int = 1,
     for a jit with compile options: the same function without them (on the tools' CPU path
     they are `runtime.xla_flags.INITIALISER_OPTIONS`; in the tests none, so both are one)."""
     options = () if nested else tuple(sorted((xla_flags.initialiser_options() or {}).items()))
-    return _jit_model_initialiser(cfg, height, width, batch, options)
+    return _jit_model_initialiser(_initialiser_config(cfg), height, width, batch, options)
+
+
+def _initialiser_config(cfg: ModelConfig) -> ModelConfig:
+    """The fields of `cfg` that the variables depend on: remat (what the backward pass keeps)
+    and the compute dtype (parameters are float32 either way) draw the same variables from
+    the same program, so they share one initialiser, traced and compiled once."""
+    return dataclasses.replace(cfg, remat=False, remat_policy=ModelConfig.remat_policy,
+                               compute_dtype=ModelConfig.compute_dtype)
 
 
 def model_init_fn(cfg: ModelConfig, height: int, width: int, batch: int = 1):
     """The initialiser `key -> variables` as a plain function (to jit or lower with other
     options: `benchmarks/compile_effort.py`)."""
-    # Remat changes what the backward pass keeps, not the variables: initialised without it,
-    # the values are the same, and the initialiser is one program (one compile, one cache
-    # entry) whether a run uses remat or not.
-    model = StereoDiffuer(dataclasses.replace(cfg, remat=False))
+    # Remat and the compute dtype change the forward and backward passes, not the
+    # variables: initialised without them, the values are the same, and the initialiser is
+    # one program (one compile, one cache entry) whatever a run uses.
+    model = StereoDiffuer(_initialiser_config(cfg))
     left, right = _init_inputs(cfg, height, width, batch)
     # lazy_init traces the forward pass on shapes only and keeps just the initialisers: the
     # same values as `init` (same random streams), a quarter of its compile (smoke config:

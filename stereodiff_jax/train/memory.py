@@ -27,7 +27,7 @@ import jax.extend.core as jex_core
 import jax.numpy as jnp
 import ml_collections
 import numpy as np
-from jax._src.ad_checkpoint import saved_residuals
+from jax._src.ad_checkpoint import _saved_residuals
 
 from stereodiff_jax.config import parse_run
 from stereodiff_jax.train import step as step_lib
@@ -66,6 +66,29 @@ def largest_op_bytes(jaxpr) -> int:
     return best
 
 
+def _residuals_and_gradient(loss, *args):
+    """What `jax.ad_checkpoint.saved_residuals(loss, *args)` lists, and the jaxpr of
+    `jax.grad(loss)`, from one trace: the forward pass, which autodiff's partial evaluation
+    splits into what it keeps and the backward pass, is traced once instead of twice."""
+    leaves, tree = jax.tree_util.tree_flatten(args)
+
+    def flat_loss(*xs):
+        return loss(*jax.tree_util.tree_unflatten(tree, xs))
+
+    def forward_and_backward(*xs):
+        out, backward = jax.vjp(flat_loss, *xs)
+        return out, backward, backward(jnp.ones_like(out))
+
+    closed, shapes = jax.make_jaxpr(forward_and_backward, return_shape=True)(*leaves)
+    jaxpr = closed.jaxpr
+    num_res = len(jax.tree_util.tree_leaves(shapes[1]))
+    # the outputs: the loss, then the residuals (the backward function's leaves), then the
+    # gradients; saved_residuals reads a jaxpr whose outputs are the residuals alone
+    kept = jaxpr.replace(outvars=jaxpr.outvars[1:1 + num_res])
+    # (unnamed arguments: each is listed "from the argument at flattened index i")
+    return _saved_residuals(kept, ("",) * len(leaves)), jaxpr
+
+
 def abstract_batch(batch: int, height: int, width: int) -> dict:
     return {"left": jax.ShapeDtypeStruct((batch, height, width, 3), jnp.uint8),
             "right": jax.ShapeDtypeStruct((batch, height, width, 3), jnp.uint8),
@@ -92,7 +115,7 @@ def train_step_estimate(config: ml_collections.ConfigDict, batch: Optional[int] 
     def loss(params, stats, data):
         return step_lib.compute_loss(params, stats, data, key, settings)[0]
 
-    res = saved_residuals(loss, state.params, state.batch_stats, data)
+    res, grad_jaxpr = _residuals_and_gradient(loss, state.params, state.batch_stats, data)
     # Arguments of the step (the parameters, the batch) appear among the residuals; they
     # are counted in the state instead.
     resid = sum(_nbytes(a) for a, desc in res if "from the argument" not in desc)
@@ -103,8 +126,7 @@ def train_step_estimate(config: ml_collections.ConfigDict, batch: Optional[int] 
                    + sum(_nbytes(x) for x in leaves(state.ema_params))
                    + 2 * sum(_nbytes(x) for x in leaves(state.batch_stats))
                    + sum(_nbytes(x) for x in leaves(data)))
-    grad_jaxpr = jax.make_jaxpr(jax.grad(loss))(state.params, state.batch_stats, data)
-    transient = largest_op_bytes(grad_jaxpr.jaxpr)
+    transient = largest_op_bytes(grad_jaxpr)
     tflops = None
     if flops:
         lowered = step_lib.jit_train_step(settings).lower(
