@@ -399,9 +399,9 @@ def model_initialiser(cfg: ModelConfig, height: int, width: int, batch: int = 1,
 
 
 def _initialiser_config(cfg: ModelConfig) -> ModelConfig:
-    """The fields of `cfg` that the variables depend on: remat (what the backward pass keeps)
-    and the compute dtype (parameters are float32 either way) draw the same variables from
-    the same program, so they share one initialiser, traced and compiled once."""
+    """`cfg` with the fields the variables do not depend on at their defaults: remat (what
+    the backward pass keeps) and the compute dtype (parameters are float32 either way) give
+    the same initialiser program, so they share one, traced and compiled once."""
     return dataclasses.replace(cfg, remat=False, remat_policy=ModelConfig.remat_policy,
                                compute_dtype=ModelConfig.compute_dtype)
 
