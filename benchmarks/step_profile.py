@@ -11,7 +11,8 @@ oneDNN convolution, was running is given beside them.
     python benchmarks/step_profile.py --config configs/small_natural.py \
         --out benchmarks/results/step_profile_demo
 
-`--variant NAME:FIELD=VALUE[,FIELD=VALUE]` (repeatable) adds programs built with those config
+`--variant NAME:FIELD=VALUE[,FIELD=VALUE]` (repeatable; a tuple value keeps its commas:
+`--variant unet4:model.unet_mults=(1,2,4,4)`) adds programs built with those config
 overrides; every program is compiled first, then they are timed in alternating rounds, so
 their ratios come from one process.
 """
@@ -19,6 +20,7 @@ their ratios come from one process.
 from __future__ import annotations
 
 import argparse
+import ast
 import json
 import os
 import re
@@ -72,8 +74,13 @@ def build(config, overrides):
     c = config.copy_and_resolve_references()
     for k, v in overrides.items():
         sect, field = k.split(".", 1)
-        c[sect][field] = type(c[sect][field])(v) if not isinstance(c[sect][field], bool) \
-            else v in ("1", "true", "True")
+        cur = c[sect][field]
+        if isinstance(cur, bool):
+            c[sect][field] = v in ("1", "true", "True")
+        elif isinstance(cur, (tuple, list)):
+            c[sect][field] = tuple(ast.literal_eval(v))
+        else:
+            c[sect][field] = type(cur)(v)
     run = parse_run(c)
     lp = run.loop
     source = loop_lib.build_source(c, "train")
@@ -144,6 +151,18 @@ def _union(spans) -> float:
     return out
 
 
+def _top_level_split(fields: str) -> list:
+    """"a=1,b=(1, 2)" -> ["a=1", "b=(1, 2)"]: commas inside brackets belong to a value."""
+    parts, depth, start = [], 0, 0
+    for i, ch in enumerate(fields):
+        depth += ch in "([{"
+        depth -= ch in ")]}"
+        if ch == "," and depth == 0:
+            parts.append(fields[start:i])
+            start = i + 1
+    return parts + [fields[start:]]
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -161,7 +180,7 @@ def main(argv=None):
     variants = {"base": {}}
     for v in args.variant:
         name, _, fields = v.partition(":")
-        variants[name] = dict(f.split("=", 1) for f in fields.split(",") if f)
+        variants[name] = dict(f.split("=", 1) for f in _top_level_split(fields) if f)
     progs = {}
     for name, ov in variants.items():
         progs[name] = build(config, ov)
