@@ -1,6 +1,11 @@
-"""The demo recipe on natural image statistics (`make demo`): configs/small.py's model, step
-budget and schedule, trained from scratch on photo-textured scenes instead of the
-procedural noise textures.
+"""The demo recipe on natural image statistics (`make demo`): configs/small.py's model with a
+fourth U-Net level, its step budget and schedule, trained from scratch on photo-textured
+scenes instead of the procedural noise textures.
+
+The fourth level puts the U-Net's self-attention at H/8 instead of H/4: over two seeds the
+real set ties the three-level network (2.652 vs 2.614 px, inside the seeds' spread), the
+step costs 0.93x and the real set's evaluation about 0.6x (docs/experiments.md). The
+shipped weights and the recipes that fine-tune them keep configs/small.py's three levels.
 
 Half FlyingThings-like "objects" scenes, half single-image stereo (stereodiff_jax.data.natural),
 each scene's largest disparity in 0.2-0.95 D, with the RAFT-Stereo / IGEV augmentations;
@@ -15,6 +20,7 @@ from configs import small
 def get_config():
     c = small.get_config()
     c.name = "small_natural"
+    c.model.unet_mults = (1, 2, 4, 4)  # the self-attention at H/8
     da = c.data
     da.train = "natural"
     da.val = "natural"
