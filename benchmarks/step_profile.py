@@ -20,7 +20,6 @@ their ratios come from one process.
 from __future__ import annotations
 
 import argparse
-import ast
 import json
 import os
 import re
@@ -71,16 +70,10 @@ def build(config, overrides):
     from stereodiff_jax.train import loop as loop_lib
     from stereodiff_jax.train import step as step_lib
 
+    from stereodiff_jax.config import apply_overrides, parse_overrides
+
     c = config.copy_and_resolve_references()
-    for k, v in overrides.items():
-        sect, field = k.split(".", 1)
-        cur = c[sect][field]
-        if isinstance(cur, bool):
-            c[sect][field] = v in ("1", "true", "True")
-        elif isinstance(cur, (tuple, list)):
-            c[sect][field] = tuple(ast.literal_eval(v))
-        else:
-            c[sect][field] = type(cur)(v)
+    apply_overrides(c, parse_overrides([f"{k}={v}" for k, v in overrides.items()]))
     run = parse_run(c)
     lp = run.loop
     source = loop_lib.build_source(c, "train")
