@@ -18,12 +18,15 @@ resumes the run and the curve, and scores the real set at intervals.
         --eval_every_minutes 15 --workdir runs/real --out benchmarks/results/learning_curve_real
 """
 
-from configs import small_natural
+from configs import small, small_natural
 
 
 def get_config():
     c = small_natural.get_config()  # the natural data and augmentations
     c.name = "small_real"
+    # the network of the weights it fine-tunes: configs/small.py's three U-Net levels, not
+    # the demo's four
+    c.model.unet_mults = small.get_config().model.unet_mults
     t = c.train
     t.init_from = "weights/small_synthetic"
     t.init_fresh = ()
