@@ -140,6 +140,20 @@ def pytest_collection_modifyitems(config, items):
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: keeps the rest
 
 
+# At the end of a `make test` run an xdist worker can be interrupted (KeyboardInterrupt)
+# while the garbage collector runs JAX's `_xla_gc_callback`, after every test has passed; pytest
+# then prints it as a PytestUnraisableExceptionWarning with a traceback, outside any test,
+# which reads like a failure. The filter is added here because pytest's unraisable-exception
+# check runs right after this hook, past the test-time warning filters; it matches only that
+# callback interrupted, nothing a test raises.
+def pytest_unconfigure(config):
+    import warnings
+
+    warnings.filterwarnings(
+        "ignore", message=r"(?s)Exception ignored in: <function _xla_gc_callback .*KeyboardInterrupt",
+        category=pytest.PytestUnraisableExceptionWarning)
+
+
 # STEREODIFF_TEST_PROFILE=FILE: one JSON line per test with the seconds this process spent
 # in XLA compilation, the number of programs it compiled and how many of those came from the
 # persistent cache (from JAX's own log records), and the programs that took over a second by
