@@ -95,3 +95,19 @@ def test_large_buffers_are_reused_instead_of_faulted_in_on_every_call():
     out_bytes = 32 * 1024 * 1024 * 4
     assert on["retained"] >= out_bytes and off["retained"] < out_bytes, (on["retained"],
                                                                          off["retained"])
+
+
+def test_the_host_description_names_the_cpu_its_cores_and_vector_width(tmp_path):
+    from stereodiff_jax.runtime import host
+
+    info = tmp_path / "cpuinfo"
+    block = ("processor\t: {i}\nvendor_id\t: AuthenticAMD\ncpu family\t: 26\nmodel\t\t: 2\n"
+             "model name\t: AMD EPYC\nflags\t\t: fpu sse2 {flags}\n\n")
+    info.write_text(block.format(i=0, flags="avx avx2 avx512f avx512bw")
+                    + block.format(i=1, flags="avx"))
+    assert host.describe(str(info), cores=2) == "AMD EPYC (family 26, model 2), 2 cores, AVX-512"
+    info.write_text("model name\t: Some CPU\nflags\t\t: sse2 avx avx2\n")
+    assert host.describe(str(info), cores=4) == "Some CPU, 4 cores, AVX2"
+    # no file (another OS): the platform's name and this process's cores, no vector width
+    missing = host.describe(str(tmp_path / "absent"))
+    assert missing.endswith(f"{len(os.sched_getaffinity(0))} cores") and "AVX" not in missing

@@ -53,6 +53,7 @@ def main(argv=None) -> dict:
     from stereodiff_jax.data.synthetic import SyntheticStereo
     from stereodiff_jax.data.synthetic_planes import PlanesStereo
     from stereodiff_jax.train.loop import train
+    from stereodiff_jax.runtime import host
 
     config = load_config(args.config)
     if args.train_steps is not None:
@@ -133,7 +134,7 @@ def main(argv=None) -> dict:
     full["run"] = {"config": os.path.relpath(args.config, _REPO), "train_steps": result.step,
                    "train_seconds_this_call": train_s, "eval_seconds": eval_s,
                    "eval_seconds_by_section": section_s,
-                   "device": str(jax.devices()[0].device_kind),
+                   "device": str(jax.devices()[0].device_kind), "host": host.describe(),
                    "checkpoints": os.path.join(args.out, "checkpoints")}
     with open(os.path.join(args.out, "report.json"), "w") as f:
         json.dump(full, f, indent=2)
@@ -143,7 +144,7 @@ def main(argv=None) -> dict:
           f"pairs ({config.train.batch_size} x {config.train.crop_size[0]} x "
           f"{config.train.crop_size[1]} crops), {config.diffusion.num_steps} reverse steps. "
           f"Training took {train_s:.0f} s in this call, evaluation {eval_s:.0f} s "
-          f"({full['run']['device']}; by section: "
+          f"({full['run']['device']}, {full['run']['host']}; by section: "
           + ", ".join(f"{k} {v:.0f} s" for k, v in section_s.items()) + ").", ""]
     for name, r in reports.items():
         md.append(evaluation.format_real(name, r) if name == "real"
