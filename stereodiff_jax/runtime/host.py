@@ -1,9 +1,10 @@
 """The machine in a few words, for reports.
 
-A training run is deterministic on one machine but not across CPUs: XLA and oneDNN choose
-their kernels for the instruction set they find, the last float bits differ, and a few
-hundred steps carry that into other weights (docs/results.md, "How far one run moves"). The
-demo's report therefore names the CPU it trained on, so two reports can be compared.
+A training run is deterministic on one machine but not across CPUs: the same demo trained
+other weights on another machine (docs/results.md, "How far one run moves"), most likely
+because XLA and oneDNN choose their kernels for the instruction set they find and a few
+hundred steps carry the last float bits' differences on. The demo's report therefore names
+the CPU it trained on, so two reports can be compared.
 """
 
 from __future__ import annotations
@@ -13,8 +14,8 @@ import platform
 
 
 def describe(cpuinfo: str = "/proc/cpuinfo", cores: int | None = None) -> str:
-    """"MODEL NAME (family F, model M), N cores, WIDEST-VECTOR-EXTENSION", from the first
-    processor of `cpuinfo` (Linux); what a file lacks is left out, and without the file the
+    """Returns "MODEL NAME (family F, model M), N cores, WIDEST-VECTOR-EXTENSION" for the
+    first processor of `cpuinfo` (Linux); what a file lacks is left out, and without the file the
     platform's machine name stands in. `cores`: the cores this process may use (default:
     its CPU affinity)."""
     fields: dict[str, str] = {}
