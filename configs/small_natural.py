@@ -2,9 +2,9 @@
 fourth U-Net level, its step budget and schedule, trained from scratch on photo-textured
 scenes instead of the procedural noise textures.
 
-The fourth level puts the U-Net's self-attention at H/8 instead of H/4: over three pairs of
-runs (two seeds, two machines) the real set stays inside one run's spread of the three-level
-network (2.737 vs 2.632 px), Motorcycle is better in all three, the step costs 0.93x and
+The fourth level puts the U-Net's self-attention at H/8 instead of H/4: over four pairs of
+runs (two seeds, two machines) the real set ties the three-level network (2.752 vs 2.722
+px), Motorcycle is better in all four, the step costs 0.93x and
 the real set's evaluation 0.5-0.7x (docs/experiments.md). The
 shipped weights and the recipes that fine-tune them keep configs/small.py's three levels.
 
