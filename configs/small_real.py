@@ -24,9 +24,9 @@ from configs import small, small_natural
 def get_config():
     c = small_natural.get_config()  # the natural data and augmentations
     c.name = "small_real"
-    # the network of the weights it fine-tunes: configs/small.py's three U-Net levels, not
-    # the demo's four
-    c.model.unet_mults = small.get_config().model.unet_mults
+    # the network of the weights it fine-tunes, whole: configs/small.py's (three U-Net
+    # levels), not the demo's (four); only the data comes from small_natural
+    c.model = small.get_config().model
     t = c.train
     t.init_from = "weights/small_synthetic"
     t.init_fresh = ()
