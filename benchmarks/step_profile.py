@@ -65,12 +65,10 @@ def build(config, overrides):
     import jax
     import numpy as np
 
-    from stereodiff_jax.config import parse_run
+    from stereodiff_jax.config import apply_overrides, parse_overrides, parse_run
     from stereodiff_jax.data import pipeline
     from stereodiff_jax.train import loop as loop_lib
     from stereodiff_jax.train import step as step_lib
-
-    from stereodiff_jax.config import apply_overrides, parse_overrides
 
     c = config.copy_and_resolve_references()
     apply_overrides(c, parse_overrides([f"{k}={v}" for k, v in overrides.items()]))
