@@ -50,7 +50,25 @@ def _median(xs):
     return xs[len(xs) // 2] if xs else float("nan")
 
 
-def measure(config, steps: int, warmup: int, pairs: int) -> dict:
+class _Prerendered:
+    """The first `n` scenes of `source`, rendered once and served again by index mod n: the
+    loop with every part of the data but the rendering."""
+
+    def __init__(self, source, n: int):
+        self._scenes = [source[i] for i in range(n)]
+        self._len = len(source)
+
+    def __len__(self):
+        return self._len
+
+    def __getitem__(self, i):
+        return self._scenes[int(i) % len(self._scenes)]
+
+    def __repr__(self):
+        return f"_Prerendered({len(self._scenes)} scenes)"
+
+
+def measure(config, steps: int, warmup: int, pairs: int, prerendered: int = 0) -> dict:
     import jax
     import numpy as np
     from jax.sharding import NamedSharding
@@ -121,7 +139,8 @@ def measure(config, steps: int, warmup: int, pairs: int) -> dict:
     it = iter(pipeline.make_train_loader(
         source, batch_size=lp.batch_size, crop=lp.crop_size, seed=lp.seed + 7,
         worker_count=lp.worker_count, photometric=lp.photometric, augment=lp.augment,
-        **{k: getattr(lp, k) for k in ("read_threads", "read_buffer") if hasattr(lp, k)}))
+        **{k: getattr(lp, k) for k in ("read_threads", "read_buffer", "scene_reuse")
+           if hasattr(lp, k)}))
     batches = max(pairs // lp.batch_size, 2)
     next(it)
     t = time.perf_counter()
@@ -156,6 +175,11 @@ def measure(config, steps: int, warmup: int, pairs: int) -> dict:
             return self._it.set_state(s)
 
     pipeline.make_train_loader = lambda *a, **k: Timed(orig(*a, **k))
+    orig_build = loop_lib.build_source
+    if prerendered > 0:
+        cache = _Prerendered(source, prerendered)
+        loop_lib.build_source = lambda c, which="train": (
+            cache if which == "train" else orig_build(c, which))
     stamps, threads = [], {}
 
     def on_step(step, state):
@@ -177,6 +201,7 @@ def measure(config, steps: int, warmup: int, pairs: int) -> dict:
             loop_lib.train(c, workdir, progress=False, on_step=on_step)
     finally:
         pipeline.make_train_loader = orig
+        loop_lib.build_source = orig_build
     steady = stamps[warmup:warmup + steps + 1]
     loop_wall = (steady[-1] - steady[0]) / (len(steady) - 1)
     loop_next = float(np.mean(inside[warmup + 1:warmup + steps + 1]))
@@ -189,6 +214,7 @@ def measure(config, steps: int, warmup: int, pairs: int) -> dict:
         "loop_rest_s_per_step": loop_wall - loop_next,
         "loop_over_model": loop_wall / model, "threads": threads,
         "cpu_count": os.cpu_count(), "steps_timed": len(steady) - 1,
+        "prerendered": int(prerendered),
     }
 
 
@@ -220,6 +246,8 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=24, help="steady loop steps timed")
     ap.add_argument("--warmup", type=int, default=3, help="loop steps left out (compile)")
     ap.add_argument("--pairs", type=int, default=12, help="pairs rendered for the render time")
+    ap.add_argument("--prerendered", type=int, default=0, metavar="N",
+                    help="the loop reads N scenes rendered before it starts (0: renders live)")
     ap.add_argument("--out", default="")
     args = ap.parse_args(argv)
 
@@ -230,10 +258,11 @@ def main(argv=None):
     logging.set_verbosity(logging.WARNING)
     config = load_config(args.config)
     apply_overrides(config, parse_overrides(args.set))
-    r = measure(config, args.steps, args.warmup, args.pairs)
+    r = measure(config, args.steps, args.warmup, args.pairs, args.prerendered)
     r["config"] = os.path.relpath(args.config, _REPO)
     r["set"] = args.set
-    text = to_markdown(r["config"] + "".join(f" {s}" for s in args.set), r)
+    text = to_markdown(r["config"] + "".join(f" {s}" for s in args.set)
+                       + (f" --prerendered {args.prerendered}" if args.prerendered else ""), r)
     print(text)
     if args.out:
         os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)

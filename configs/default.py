@@ -172,4 +172,8 @@ def get_config() -> ml_collections.ConfigDict:
     # rendered on 16 threads beside XLA's on a 2-core machine (docs/performance.md).
     da.read_threads = 1
     da.read_buffer = 8
+    # Ours: stream positions that read each scene, at shuffled places within 8 x R positions,
+    # each with its own crop and augmentations; a generated scene is rendered once for all R
+    # (data.pipeline.GlobalOrderSampler). 1: each scene once.
+    da.scene_reuse = 1
     return c

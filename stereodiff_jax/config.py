@@ -349,6 +349,7 @@ class LoopSettings:
     worker_count: int = 0
     read_threads: int = 1
     read_buffer: int = 8
+    scene_reuse: int = 1
     photometric: float = 0.0
     augment: Optional[Augment] = None
     val_size: int = 0
@@ -382,7 +383,8 @@ class LoopSettings:
                    init_fresh=tuple(str(k) for k in t.get("init_fresh", ())),
                    worker_count=int(d.worker_count),
                    read_threads=int(d.get("read_threads", 1)),
-                   read_buffer=int(d.get("read_buffer", 8)), photometric=photometric,
+                   read_buffer=int(d.get("read_buffer", 8)),
+                   scene_reuse=int(d.get("scene_reuse", 1)), photometric=photometric,
                    augment=aug if aug.spatial or aug.views else None,
                    val_size=int(d.val_size))
 

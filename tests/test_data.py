@@ -1,5 +1,6 @@
 """Loaders on tiny trees in the real layouts, the synthetic set, the grain pipeline, tfds."""
 
+import collections
 import os
 import warnings
 
@@ -237,6 +238,63 @@ class _ShiftedSource(_PositionSource):
     def __getitem__(self, i):
         out = super().__getitem__(i)
         return dict(out, disp=out["disp"] + 0.5)
+
+
+class _CountingSource(_PositionSource):
+    def __init__(self, n=40):
+        self.n, self.reads = n, 0
+
+    def __len__(self):
+        return self.n
+
+    def __getitem__(self, i):
+        self.reads += 1
+        return super().__getitem__(i)
+
+
+def test_scene_reuse_reads_each_record_r_times_per_block_renders_it_once_and_resumes(monkeypatch):
+    """data.scene_reuse = 2: every block of 16 positions reads 8 records twice (an epoch of
+    40 records is 80 positions), each position with its own crop; the cache renders each
+    record once and changes no batch; a resumed loader continues mid-block."""
+    sampler = pipeline.GlobalOrderSampler(40, seed=3, shard_options=grain.sharding.NoSharding(),
+                                          reuse=2)
+    keys = [sampler[p].record_key for p in range(80)]
+    for b in range(5):
+        assert sorted(collections.Counter(keys[16 * b:16 * b + 16]).values()) == [2] * 8
+    assert sorted(keys) == sorted(list(range(40)) * 2)
+    plain = pipeline.GlobalOrderSampler(40, seed=3, shard_options=grain.sharding.NoSharding())
+    assert "reuse" not in repr(plain) and "reuse=2" in repr(sampler)  # old checkpoints restore
+
+    def loader(src, **kw):
+        return iter(pipeline.make_train_loader(src, batch_size=2, crop=(8, 16), seed=3,
+                                               scene_reuse=2, read_threads=0, **kw))
+
+    src = _CountingSource()
+    it = loader(src)
+    first = [next(it) for _ in range(8)]  # one block
+    assert src.reads == 8
+    disp = np.concatenate([b["disp"] for b in first])
+    assert len({d.tobytes() for d in disp}) == 16  # two uses of a record: two crops
+    assert sorted({int(d.min()) // 10000 for d in disp}) == sorted(set(keys[:16]))
+    state = it.get_state()
+    later = [next(it)["disp"] for _ in range(5)]
+    resumed = loader(_CountingSource())
+    resumed.set_state(state)
+    for d in later:
+        np.testing.assert_array_equal(next(resumed)["disp"], d)
+    monkeypatch.setattr(pipeline, "CachedScenes", lambda source, capacity: source)
+    uncached_src = _CountingSource()
+    uncached = loader(uncached_src)
+    for b in first:
+        np.testing.assert_array_equal(next(uncached)["disp"], b["disp"])
+    assert uncached_src.reads == 16
+    monkeypatch.undo()
+    scene = pipeline.CachedScenes(_CountingSource(), 2)[3]
+    with pytest.raises(ValueError, match="read-only"):
+        scene["disp"][0, 0] = 1.0
+    with pytest.raises(ValueError, match="scene_reuse = 0"):
+        pipeline.make_train_loader(_PositionSource(), batch_size=2, crop=(8, 16), seed=3,
+                                   scene_reuse=0)
 
 
 def test_global_batches_do_not_depend_on_the_process_count():

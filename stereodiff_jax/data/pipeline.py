@@ -12,12 +12,20 @@ global batch t is stream positions [t b P, (t + 1) b P) whatever P is, and each 
 crop is seeded by the position, so 1 process and P processes train on the same global
 batches. The iterator state (`get_state` / `set_state`, one per process) is saved with every
 checkpoint, so a resumed run sees exactly the batches an uninterrupted one would.
+
+Scene reuse (`scene_reuse` R > 1, data.scene_reuse): the stream reads each record R times,
+at R positions within one block of `REUSE_BLOCK` x R positions, each position with its own
+crop and augmentations; a small cache in front of the source (`CachedScenes`) renders a
+generated scene once for its R uses. For generated sources rendering is most of the data's
+cost (docs/performance.md), so this divides it by about R.
 """
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import sys
+import threading
 from typing import Optional, Sequence
 
 import cv2
@@ -219,6 +227,55 @@ class ViewAugment(grain.transforms.RandomMap):
                             noise_blur=float(self.aug.noise_blur), eraser=float(self.aug.eraser))
 
 
+REUSE_BLOCK = 8  # distinct records per block of the stream when each is read several times
+
+
+class CachedScenes:
+    """`source` with its last `capacity` records kept, so a record read again soon (scene
+    reuse) is not rendered again. Transparent: the same records, the same repr; the arrays
+    it hands out are read-only (an operation that wrote into one would change the next use).
+    With several worker processes each keeps its own cache."""
+
+    def __init__(self, source, capacity: int):
+        if int(capacity) < 1:
+            raise ValueError(f"CachedScenes needs capacity >= 1, got {capacity}")
+        self._source = source
+        self._capacity = int(capacity)
+        self._lock = threading.Lock()
+        self._scenes: collections.OrderedDict = collections.OrderedDict()
+        self.misses = 0
+
+    def __len__(self) -> int:
+        return len(self._source)
+
+    def __repr__(self) -> str:
+        return repr(self._source)
+
+    def __getstate__(self):  # to a worker process: no lock, an empty cache
+        return {"source": self._source, "capacity": self._capacity}
+
+    def __setstate__(self, state):
+        self.__init__(state["source"], state["capacity"])
+
+    def __getitem__(self, key):
+        key = int(key)
+        with self._lock:
+            scene = self._scenes.get(key)
+            if scene is not None:
+                self._scenes.move_to_end(key)
+        if scene is None:
+            scene = dict(self._source[key])
+            for v in scene.values():
+                if isinstance(v, np.ndarray):
+                    v.setflags(write=False)
+            with self._lock:
+                self.misses += 1
+                self._scenes[key] = scene
+                while len(self._scenes) > self._capacity:
+                    self._scenes.popitem(last=False)
+        return dict(scene)
+
+
 class GlobalOrderSampler:
     """A shuffled, repeating stream of record keys that does not depend on the process count.
 
@@ -229,17 +286,27 @@ class GlobalOrderSampler:
     batch b read exactly the positions one process with batch b P reads. The crop of a
     position is seeded by `seed + position`, as `IndexSampler` does; with one process the
     stream equals `IndexSampler(shuffle=True, seed=seed)`'s.
+
+    reuse R > 1: position p reads the record of ordinal b B + pi_b(p mod B R) mod B in that
+    order, b = p // (B R), B = REUSE_BLOCK, pi_b a permutation of the block's B R slots seeded
+    by (seed, b): each record R times within one block, in shuffled slots, an epoch R times
+    as long. The crop and augmentations stay seeded by the position.
     """
 
     def __init__(self, num_records: int, *, seed: int,
-                 shard_options: grain.sharding.ShardOptions, num_epochs: Optional[int] = None):
+                 shard_options: grain.sharding.ShardOptions, num_epochs: Optional[int] = None,
+                 reuse: int = 1):
         if num_records < 1:
             raise ValueError(f"GlobalOrderSampler needs at least one record, got {num_records}")
+        if int(reuse) < 1:
+            raise ValueError(f"data.scene_reuse = {reuse} must be >= 1 (1: each record once)")
         self._num_records = int(num_records)
         self._seed = int(seed)
         self._shard_options = shard_options  # read by grain.DataLoader
         self._num_epochs = num_epochs
-        self._max_index = None if num_epochs is None else int(num_epochs) * self._num_records
+        self._reuse = int(reuse)
+        self._max_index = (None if num_epochs is None
+                           else int(num_epochs) * self._num_records * self._reuse)
         self._keys = grain.MapDataset.range(self._num_records).shuffle(seed=self._seed)
 
     def __len__(self) -> int:
@@ -248,15 +315,24 @@ class GlobalOrderSampler:
     def __repr__(self) -> str:
         # Stored with the iterator state and compared on restore: it names the shard, so a
         # process cannot restore another process's position.
+        reuse = f", reuse={self._reuse}" if self._reuse != 1 else ""
         return (f"GlobalOrderSampler(num_records={self._num_records}, seed={self._seed}, "
-                f"shard_options={self._shard_options!r}, num_epochs={self._num_epochs})")
+                f"shard_options={self._shard_options!r}, num_epochs={self._num_epochs}{reuse})")
+
+    def ordinal(self, index: int) -> int:
+        """The place in the shuffled record order that stream position `index` reads."""
+        if self._reuse == 1:
+            return int(index)
+        block, slot = divmod(int(index), REUSE_BLOCK * self._reuse)
+        slots = np.random.default_rng([self._seed, block]).permutation(REUSE_BLOCK * self._reuse)
+        return block * REUSE_BLOCK + int(slots[slot]) % REUSE_BLOCK
 
     def __getitem__(self, index: int) -> grain.RecordMetadata:
         if index < 0 or (self._max_index is not None and index >= self._max_index):
             raise IndexError(f"stream position {index} outside [0, {self._max_index})")
         rng = np.random.Generator(np.random.Philox(key=self._seed + int(index)))
-        return grain.RecordMetadata(index=int(index), record_key=int(self._keys[int(index)]),
-                                    rng=rng)
+        return grain.RecordMetadata(index=int(index),
+                                    record_key=int(self._keys[self.ordinal(index)]), rng=rng)
 
 
 def make_train_loader(
@@ -273,6 +349,7 @@ def make_train_loader(
     shard: Optional[grain.sharding.ShardOptions] = None,
     photometric: float = 0.0,
     augment: Optional["Augment"] = None,
+    scene_reuse: int = 1,
 ) -> grain.DataLoader:
     """A shuffled, cropped, batched loader over `source` (per-process batch `batch_size`).
 
@@ -282,6 +359,8 @@ def make_train_loader(
     read_threads, read_buffer: threads that read records (for generated sources: render
     scenes) ahead of the consumer, and the records they may hold ready (grain's
     `ReadOptions`; 0 threads: read when asked). The batches do not depend on them.
+    scene_reuse: how many stream positions read each record (`GlobalOrderSampler`'s reuse),
+    the source behind a `CachedScenes` that holds two blocks' records.
     shard: this loader's part of the global stream; by default this JAX process's
     (`ShardByJaxProcess`), or none with `shard_by_process=False`.
     """
@@ -294,7 +373,9 @@ def make_train_loader(
         shard = (grain.sharding.ShardByJaxProcess(drop_remainder=True) if shard_by_process
                  else grain.sharding.NoSharding())
     sampler = GlobalOrderSampler(len(source), seed=int(seed), shard_options=shard,
-                                 num_epochs=num_epochs)
+                                 num_epochs=num_epochs, reuse=int(scene_reuse))
+    if int(scene_reuse) > 1:
+        source = CachedScenes(source, 2 * REUSE_BLOCK)
     return grain.DataLoader(
         data_source=source,
         sampler=sampler,

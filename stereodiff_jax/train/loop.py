@@ -304,7 +304,8 @@ def train(config: ml_collections.ConfigDict, workdir: str, *, progress: bool = T
     it = iter(pipeline.make_train_loader(
         source, batch_size=local_batch, crop=loop.crop_size, seed=loop.seed,
         worker_count=loop.worker_count, read_threads=loop.read_threads,
-        read_buffer=loop.read_buffer, photometric=loop.photometric, augment=loop.augment))
+        read_buffer=loop.read_buffer, photometric=loop.photometric, augment=loop.augment,
+        scene_reuse=loop.scene_reuse))
     if data_state is not None:
         try:
             it.set_state(data_state)
