@@ -69,7 +69,7 @@ def get_config():
     t.lr_boundaries_epochs = ()
     t.num_epochs = 1
     t.steps_per_epoch = 480
-    t.num_steps = 480  # the demo budget: 16-19 training minutes on 2 CPU cores
+    t.num_steps = 480  # the procedural recipe's budget (the demo, small_natural, runs 600)
     t.lr_schedule = "cosine"  # warm-up then cosine decay over the short budget
     t.warmup_steps = 30
     t.lr_final_fraction = 0.05

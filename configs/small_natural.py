@@ -1,12 +1,17 @@
 """The demo recipe on natural image statistics (`make demo`): configs/small.py's model with a
-fourth U-Net level, its step budget and schedule, trained from scratch on photo-textured
-scenes instead of the procedural noise textures.
+fourth U-Net level and its schedule, trained from scratch on photo-textured scenes instead
+of the procedural noise textures, for 600 steps that read each scene twice.
 
 The fourth level puts the U-Net's self-attention at H/8 instead of H/4: over four pairs of
 runs (two seeds, two machines) the real set ties the three-level network (2.752 vs 2.722
 px), Motorcycle is better in all four, the step costs 0.93x and
-the real set's evaluation 0.5-0.7x (docs/experiments.md). The
-shipped weights and the recipes that fine-tune them keep configs/small.py's three levels.
+the real set's evaluation 0.5-0.7x (docs/experiments.md).
+Each scene read twice (`data.scene_reuse = 2`, each use its own crop and augmentations)
+halves the rendering, which the loop paid almost in full beside the step: 480 steps took
+0.87-0.88x the training time at the same score within the seeds' spread, and 600 of them
+take about the time 480 took, with better scores on both seeds (docs/experiments.md).
+The shipped weights and the recipes that fine-tune them keep configs/small.py's three
+levels and read each scene once.
 
 Half FlyingThings-like "objects" scenes, half single-image stereo (stereodiff_jax.data.natural),
 each scene's largest disparity in 0.2-0.95 D, with the RAFT-Stereo / IGEV augmentations;
@@ -22,6 +27,7 @@ def get_config():
     c = small.get_config()
     c.name = "small_natural"
     c.model.unet_mults = (1, 2, 4, 4)  # the self-attention at H/8
+    c.train.num_steps = 600  # 480 steps of configs/small.py's budget, plus what reuse saves
     da = c.data
     da.train = "natural"
     da.val = "natural"
@@ -35,4 +41,5 @@ def get_config():
     da.aug_color = 0.5
     da.aug_noise_blur = 0.3
     da.aug_eraser = 0.3
+    da.scene_reuse = 2  # each scene rendered once for two crops
     return c

@@ -38,4 +38,5 @@ def get_config():
     t.ema_decay = 0.998
     t.checkpoint_every_steps = 50
     c.data.natural_size = 100000
+    c.data.scene_reuse = 1  # each scene once, as the shipped weights were trained
     return c

@@ -363,6 +363,10 @@ class LoopSettings:
         if photometric < 0:
             raise ValueError(f"config.data.photometric = {photometric} must be >= 0 "
                              "(0: no photometric jitter)")
+        scene_reuse = int(d.get("scene_reuse", 1))
+        if scene_reuse < 1:
+            raise ValueError(f"config.data.scene_reuse = {scene_reuse} must be >= 1 (1: each "
+                             "scene once)")
         try:
             aug = Augment(scale=tuple(float(v) for v in d.get("aug_scale", (0.0, 0.0))),
                           stretch=float(d.get("aug_stretch", 0.0)),
@@ -384,7 +388,7 @@ class LoopSettings:
                    worker_count=int(d.worker_count),
                    read_threads=int(d.get("read_threads", 1)),
                    read_buffer=int(d.get("read_buffer", 8)),
-                   scene_reuse=int(d.get("scene_reuse", 1)), photometric=photometric,
+                   scene_reuse=scene_reuse, photometric=photometric,
                    augment=aug if aug.spatial or aug.views else None,
                    val_size=int(d.val_size))
 

@@ -73,6 +73,7 @@ def test_a_run_config_is_parsed_once_into_typed_settings():
     hash(run.step), hash(run.sampler), hash(run.optimizer)  # static jit arguments
     for field, value, message in (("train.trainable", "some", "train.trainable"),
                                   ("data.photometric", -1.0, "data.photometric"),
+                                  ("data.scene_reuse", 0, "data.scene_reuse"),
                                   ("train.lr_schedule", "linear", "train.lr_schedule"),
                                   ("diffusion.start", "zeros", "diffusion.start")):
         bad = c.copy_and_resolve_references()

@@ -2,7 +2,7 @@
 
 1. Trains `configs/small_natural.py` (configs/small.py's model with a fourth U-Net level, and
    its budget, on photo-textured scenes, stereodiff_jax.data.natural) for the config's step
-   budget (480 steps), checkpointing to runs/demo/checkpoints.
+   budget (600 steps), checkpointing to runs/demo/checkpoints.
    Running the demo again resumes (or, when finished, skips) the training.
 2. Evaluates the final model on held-out synthetic and tilted-plane pairs (another seed; at
    the same size, so they share one compiled program), on the bundled
