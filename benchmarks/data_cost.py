@@ -14,6 +14,8 @@ Measured in one process, nothing else should run (each part alone, then the loop
               compile, left out): its wall time per step, the time its thread spent inside the
               loader's `next()`, and the rest (dispatch, waiting for the device).
 Threads: the process's threads by name while the loop runs (XLA's pool, OpenMP's, grain's).
+`--prerendered N`: the loop reads N scenes rendered before it starts, so it has every part
+of the data but the rendering.
 
 Writes OUT.json and OUT.md; `--set field=value` overrides config fields (as train.py does).
 """

@@ -234,7 +234,8 @@ class CachedScenes:
     """`source` with its last `capacity` records kept, so a record read again soon (scene
     reuse) is not rendered again. Transparent: the same records, the same repr; the arrays
     it hands out are read-only (an operation that wrote into one would change the next use).
-    With several worker processes each keeps its own cache."""
+    Each process, and each grain worker process, keeps its own cache, so a record whose uses
+    fall to two of them is rendered by both."""
 
     def __init__(self, source, capacity: int):
         if int(capacity) < 1:
@@ -243,7 +244,6 @@ class CachedScenes:
         self._capacity = int(capacity)
         self._lock = threading.Lock()
         self._scenes: collections.OrderedDict = collections.OrderedDict()
-        self.misses = 0
 
     def __len__(self) -> int:
         return len(self._source)
@@ -269,7 +269,6 @@ class CachedScenes:
                 if isinstance(v, np.ndarray):
                     v.setflags(write=False)
             with self._lock:
-                self.misses += 1
                 self._scenes[key] = scene
                 while len(self._scenes) > self._capacity:
                     self._scenes.popitem(last=False)
