@@ -9,8 +9,8 @@ the real set's evaluation 0.5-0.7x (docs/experiments.md).
 Each scene read twice (`data.scene_reuse = 2`, each use its own crop and augmentations)
 halves the rendering, which the loop paid almost in full beside the step: 480 steps took
 0.87-0.88x the training time at the same score within the seeds' spread, and 600 of them
-take about the time 480 took: real set 2.326 / 2.834 px at seeds 0 / 1 against 2.908 /
-2.794, the other sets better or within 0.04 px (docs/experiments.md).
+take about the time 480 took: real set 2.326 / 2.834 / 2.856 px at seeds 0 / 1 / 2
+against 2.908 / 2.794 / 3.232, Motorcycle better with every seed (docs/experiments.md).
 The shipped weights and the recipes that fine-tune them keep configs/small.py's three
 levels and read each scene once.
 
