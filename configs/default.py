@@ -112,6 +112,9 @@ def get_config() -> ml_collections.ConfigDict:
     # differ from the checkpoint's.
     t.init_fresh = ()
     t.trainable = "all"  # "refinement": update SAP, attention and U-Net only (stereo part held)
+    # Those modules' learning rate as a fraction of learning_rate (ours; 1 = one rate, the
+    # paper's): Adam's update is linear in the rate, so their updates are scaled.
+    t.refine_lr_scale = 1.0
 
     da = c.data = ml_collections.ConfigDict()
     # Training source: synthetic | sceneflow | kitti2015 | kitti2012 | kitti_mix | tfds

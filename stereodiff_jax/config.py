@@ -230,6 +230,7 @@ class StepSettings:
     clip_y0: bool = True
     trainable: str = "all"
     refine_window: tuple = ()  # (h, w) px: the U-Net trains on a random window of the crop
+    refine_lr_scale: float = 1.0  # the refinement modules' learning rate over the stereo part's
 
     @classmethod
     def from_config(cls, config: ml_collections.ConfigDict) -> "StepSettings":
@@ -264,6 +265,10 @@ class StepSettings:
         if trainable not in TRAINABLE:
             raise ValueError(f"train.trainable must be one of {TRAINABLE}, got {trainable!r}")
         window = _refine_window(config)
+        lr_scale = float(t.get("refine_lr_scale", 1.0))
+        if not 0.0 <= lr_scale < float("inf"):
+            raise ValueError(f"train.refine_lr_scale must be a finite number >= 0, got "
+                             f"{t.get('refine_lr_scale')!r}")
         return cls(model=model_config(config),
                    num_timesteps=int(config.diffusion.num_timesteps),
                    cosine_s=float(config.diffusion.cosine_s),
@@ -273,7 +278,7 @@ class StepSettings:
                    refine_loss=str(t.get("refine_loss", "mse")),
                    ema_decay=decay,
                    noised=noised, start=str(d.start), clip_y0=bool(d.clip_y0),
-                   trainable=trainable, refine_window=window)
+                   trainable=trainable, refine_window=window, refine_lr_scale=lr_scale)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -74,6 +74,7 @@ def test_a_run_config_is_parsed_once_into_typed_settings():
     for field, value, message in (("train.trainable", "some", "train.trainable"),
                                   ("data.photometric", -1.0, "data.photometric"),
                                   ("data.scene_reuse", 0, "data.scene_reuse"),
+                                  ("train.refine_lr_scale", -0.5, "train.refine_lr_scale"),
                                   ("train.lr_schedule", "linear", "train.lr_schedule"),
                                   ("diffusion.start", "zeros", "diffusion.start")):
         bad = c.copy_and_resolve_references()

@@ -7,6 +7,7 @@ import jax
 import pytest
 import jax.numpy as jnp
 import numpy as np
+from jax.flatten_util import ravel_pytree
 
 from stereodiff_jax.train import step as step_lib
 from stereodiff_jax.config import load_config, model_config
@@ -42,6 +43,43 @@ def test_trainable_refinement_holds_the_stereo_part_exactly(refinement, attentio
             assert m > 0, name
         else:
             assert m == 0.0, name
+
+
+def test_refine_lr_scale_scales_the_refinement_modules_updates_and_nothing_else(
+        random_smoke_batch, lean_smoke):
+    """train.refine_lr_scale = 0.5: from one state and batch, every refinement module's update
+    is half the update at 1 (Adam's is linear in the rate); every other module's scale is 1."""
+    c = lean_smoke()
+    c.train.warmup_steps = 0
+    # the first test's settings: its compiled step (rate scale 1) is this test's first
+    c.train.trainable = "refinement"
+    c.train.ema_decay = 0.99
+    state = step_lib.create_train_state(c, jax.random.PRNGKey(0))
+    scale = step_lib._refinement_update_scale(state.params, 0.5)
+    _, unflatten = ravel_pytree(state.params)
+    for name, tree in unflatten(scale).items():
+        for leaf in jax.tree_util.tree_leaves(tree):
+            assert np.all(np.asarray(leaf) == (0.5 if name in step_lib.REFINEMENT_MODULES
+                                               else 1.0)), name
+    before = jax.tree_util.tree_map(np.asarray, state.params)
+    batch = random_smoke_batch()
+    moved = {}
+    for s in (1.0, 0.5):
+        c.train.refine_lr_scale = s
+        settings = step_lib.StepSettings.from_config(c)
+        new, _ = jax.jit(lambda st, b: step_lib.train_step(st, b, jax.random.PRNGKey(1),
+                                                           settings=settings))(state, batch)
+        moved[s] = jax.tree_util.tree_map(lambda a, b: np.asarray(a) - b, new.params, before)
+    refined_moved = 0.0
+    for name in moved[1.0]:
+        half = 0.5 if name in step_lib.REFINEMENT_MODULES else 1.0
+        for a, b in zip(jax.tree_util.tree_leaves(moved[0.5][name]),
+                        jax.tree_util.tree_leaves(moved[1.0][name])):
+            # p + u - p rounds at p's ulp: about 1e-7 of the weights here
+            np.testing.assert_allclose(a, half * b, rtol=1e-3, atol=1e-6, err_msg=name)
+            if half < 1:
+                refined_moved = max(refined_moved, float(np.abs(b).max()))
+    assert refined_moved > 1e-4  # the U-Net's last conv moved by about the rate
 
 
 def test_the_initialisers_level_draws_the_default_levels_values_bit_for_bit():

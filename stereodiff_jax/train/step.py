@@ -91,6 +91,16 @@ def _hold_fixed(params, trainable: str):
             for k, v in params.items()}
 
 
+def _refinement_update_scale(params, scale: float) -> jax.Array:
+    """`scale` for every element of the REFINEMENT_MODULES, 1 elsewhere, in `flat_params`
+    order (`train.refine_lr_scale`): Adam's update is the learning rate times a function of
+    the moments, so scaling it gives those modules their own rate."""
+    def per_leaf(path, x):
+        return jnp.full(x.shape, scale if path[0].key in REFINEMENT_MODULES else 1.0, x.dtype)
+
+    return flat_params(jax.tree_util.tree_map_with_path(per_leaf, params))
+
+
 def learning_rate_schedule(opt) -> optax.Schedule:
     """The learning rate against the optimiser step (`opt`: OptimizerSettings, or a config).
 
@@ -388,6 +398,8 @@ def train_step(state: TrainState, batch: dict, key: jax.Array, *, settings: Step
     flat_grads, unflatten = ravel_pytree(grads)
     flat = flat_params(state.params)
     updates, opt_state = state.tx.update(flat_grads, state.opt_state, flat)
+    if settings.refine_lr_scale != 1.0:
+        updates = updates * _refinement_update_scale(state.params, settings.refine_lr_scale)
     flat = optax.apply_updates(flat, updates)
     new_state = state.replace(step=state.step + 1, params=unflatten(flat), opt_state=opt_state,
                               batch_stats=new_stats)
