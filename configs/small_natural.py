@@ -1,6 +1,7 @@
 """The demo recipe on natural image statistics (`make demo`): configs/small.py's model with a
 fourth U-Net level and its schedule, trained from scratch on photo-textured scenes instead
-of the procedural noise textures, for 600 steps that read each scene twice.
+of the procedural noise textures, for 600 steps that read each scene twice, at twice the
+peak learning rate (2e-3).
 
 The fourth level puts the U-Net's self-attention at H/8 instead of H/4: over four pairs of
 runs (two seeds, two machines) the real set ties the three-level network (2.752 vs 2.722
@@ -11,6 +12,9 @@ halves the rendering, which the loop paid almost in full beside the step: 480 st
 0.87-0.88x the training time at the same score within the seeds' spread, and 600 of them
 take about the time 480 took: real set 2.326 / 2.834 / 2.856 px at seeds 0 / 1 / 2
 against 2.908 / 2.794 / 3.232, Motorcycle better with every seed (docs/experiments.md).
+The peak learning rate of 2e-3 (configs/small.py's 1e-3) trains a better stereo part in
+the same steps: real set 2.221 / 2.281 / 2.263 px at seeds 0 / 1 / 2 against 2.326 / 2.834
+/ 2.856, every held-out set better with every seed (docs/experiments.md).
 The shipped weights and the recipes that fine-tune them keep configs/small.py's three
 levels and read each scene once.
 
@@ -29,6 +33,7 @@ def get_config():
     c.name = "small_natural"
     c.model.unet_mults = (1, 2, 4, 4)  # the self-attention at H/8
     c.train.num_steps = 600  # 480 steps of configs/small.py's budget, plus what reuse saves
+    c.train.learning_rate = 2e-3  # twice configs/small.py's peak: better with every seed
     da = c.data
     da.train = "natural"
     da.val = "natural"

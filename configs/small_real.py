@@ -31,7 +31,7 @@ def get_config():
     t.init_from = "weights/small_synthetic"
     t.init_fresh = ()
     t.trainable = "all"
-    t.learning_rate = 5e-4  # a fine-tune of trained weights: half the from-scratch peak
+    t.learning_rate = 5e-4  # a fine-tune of trained weights: half configs/small.py's peak (1e-3)
     t.num_steps = 8000
     t.steps_per_epoch = 8000
     t.warmup_steps = 50
